@@ -11,7 +11,9 @@
  *   3. spin rate |Omega| of the gain-corrected gyro Omega = gyroGain o gyro (no feedback terms:
  *      feeding the feedback into the boost would be positive feedback);
  *   4. roll-pitch error e_rp = d_meas x d_est (accelerometer against the DCM's bottom row);
- *   5. heading error e_yaw from the magnetometer, recomputed at each new sample and held;
+ *   5. heading error e_yaw from the magnetometer, recomputed at each new sample and held; the
+ *      sample is levelled with the accelerometer's down since the previous one (fastrot's
+ *      addition, magLevelFromAccel);
  *   6. PI drift compensation: omega_P = boost (kp e), d omega_I/dt = ki e unless dizzy-proof
  *      frozen;
  *   7. gyro gain calibration (Eq. 7);
@@ -47,6 +49,11 @@
 /* A magnetometer sample whose horizontal projection (in earth axes) is below this fraction of
  * its length points almost straight up or down: its heading is meaningless, so it is skipped. */
 #define MIN_HORIZONTAL_FIELD_FRACTION 0.01
+
+/* The accelerometer's down vectors over a revolution are trusted for levelling the magnetometer
+ * only if their mean is at least this long (unit vectors spread by about 37 deg; see
+ * levelling_down). */
+#define MIN_LEVELLING_AGREEMENT 0.8
 
 /* Steps longer than this are refused: nothing an IMU produces, and it keeps every product of
  * rates and h far from overflow. */
@@ -237,6 +244,8 @@ void dcm_default_params(DcmParams *params) {
     /* MatrixPilot removes the forward acceleration it differentiates from GPS speed (4 Hz); two
      * 0.25 s stages smooth a noisy airspeed as much, with about 0.5 s of lag (estimate). */
     params->forwardAccelerationTau = 0.25;
+    /* fastrot's addition (not in the seed or MatrixPilot): see level_with_measured_down. */
+    params->magLevelFromAccel = 1;
 }
 
 static int is_switch(int value) { return value == 0 || value == 1; }
@@ -266,6 +275,7 @@ const char *dcm_invalid_parameter(const DcmParams *p) {
     if (!in_range(p->magLatency, 0.0, 1e3)) return "magLatency";
     if (!in_range(p->magDeclination, -2.0 * DCM_PI, 2.0 * DCM_PI)) return "magDeclination";
     if (!in_range(p->forwardAccelerationTau, 0.0, 1e3)) return "forwardAccelerationTau";
+    if (!is_switch(p->magLevelFromAccel)) return "magLevelFromAccel";
     return NULL;
 }
 
@@ -352,6 +362,8 @@ static void history_push(DcmState *state) {
     state->historyHead = (state->historyHead + 1) % DCM_HISTORY_LENGTH;
     state->historyTime[state->historyHead] = state->time;
     memcpy(state->historyR[state->historyHead], state->R, sizeof state->R);
+    memcpy(state->historyDownTotal[state->historyHead], state->downEarthTotal,
+           sizeof state->downEarthTotal);
     if (state->historyCount < DCM_HISTORY_LENGTH) ++state->historyCount;
 }
 
@@ -445,11 +457,46 @@ static int measured_down(const DcmState *state, const DcmInputs *in, const doubl
     return 1;
 }
 
-/* Horizontal unit direction (north, east) of the magnetometer sample seen through attitude R.
- * Returns 0 for a zero or (nearly) vertical field. */
-static int horizontal_field(double R[3][3], const double mag[3], double *north, double *east) {
+/* Rotate an earth-axes vector by the smallest rotation that takes the measured down vector
+ * down_earth (the accelerometer's "down" seen through the estimate, summed over the last
+ * revolution) onto the earth vertical. Returns 0 (vector unchanged) if down_earth is zero or
+ * points more than 90 deg away from the vertical.
+ *
+ * Why: MatrixPilot takes the heading error from the magnetometer sample projected onto the
+ * horizontal plane of the estimate. A tilt error delta about the horizontal axis that points to
+ * magnetic north then tips the field's vertical component (sin dip) into the horizontal one (cos
+ * dip) and reads as a heading error of tan(dip) delta: twice the tilt error at 63.5 deg of dip.
+ * Fast rotation about a tilted axis with a gyro scale error holds a tilt error of the same order
+ * as the heading error (seed Eq. 3 and the 16.7 deg of "Variable Proportional Feedback Gain"), and
+ * the yaw loop turned that into a heading error 1.6-1.9 times the seed's figure about an axis 30
+ * deg from the vertical (tests/test_mag_levelling.py; the flagship's transient went from 26.9 to
+ * 19.0 deg). Levelled with the accelerometer, the sample carries only the estimate's heading
+ * error. The accelerometer's own error leaks in instead, by the same tan(dip), but averaged over a
+ * revolution (levelling_down), where body-fixed errors cancel. The estimate's error changes slowly
+ * in earth axes, so the correction measured now holds for the sample's (earlier) instant too. */
+static int level_with_measured_down(const double down_earth[3], double vector[3]) {
+    const double length = norm3(down_earth);
+    if (!(length > 0.0)) return 0;
+    const double a[3] = {down_earth[0] / length, down_earth[1] / length, down_earth[2] / length};
+    const double cosine = a[2];
+    if (!(cosine > 0.0)) return 0;
+    /* Rodrigues for the rotation taking a onto e3: axis a x e3 = (a_y, -a_x, 0), |axis| = sin. */
+    const double axis[3] = {a[1], -a[0], 0.0};
+    double turned[3];
+    cross3(axis, vector, turned);
+    const double along = dot3(axis, vector) / (1.0 + cosine);
+    for (int i = 0; i < 3; ++i) vector[i] = cosine * vector[i] + turned[i] + along * axis[i];
+    return 1;
+}
+
+/* Horizontal unit direction (north, east) of the magnetometer sample seen through attitude R,
+ * levelled with the measured down (down_earth, in R's earth axes) unless that is NULL. Returns 0
+ * for a zero or (nearly) vertical field. */
+static int horizontal_field(double R[3][3], const double mag[3], const double *down_earth,
+                            double *north, double *east) {
     double field_earth[3];
     times(R, mag, field_earth);
+    if (down_earth != NULL) level_with_measured_down(down_earth, field_earth);
     const double horizontal = hypot(field_earth[0], field_earth[1]);
     if (!(horizontal > MIN_HORIZONTAL_FIELD_FRACTION * norm3(field_earth))) return 0;
     *north = field_earth[0] / horizontal;
@@ -459,28 +506,57 @@ static int horizontal_field(double R[3][3], const double mag[3], double *north, 
 
 /* The magnetometer sample's horizontal direction in earth axes, seen through the attitude at its
  * measurement instant (now - magLatency, when the latency is compensated) or through the current
- * one. Returns 0 if the sample carries no heading. */
+ * one, levelled with down_earth unless that is NULL. Returns 0 if the sample carries no heading. */
 static int sample_direction(DcmState *state, const DcmParams *p, const DcmInputs *in,
-                            const double omega_gyro[3], double *north, double *east) {
+                            const double omega_gyro[3], const double *down_earth, double *north,
+                            double *east) {
     double R_sample[3][3];
     if (p->magLatencyCompensation) {
         attitude_at(state, state->time - p->magLatency, omega_gyro, R_sample);
     } else {
         memcpy(R_sample, state->R, sizeof R_sample);
     }
-    return horizontal_field(R_sample, in->mag, north, east);
+    return horizontal_field(R_sample, in->mag, down_earth, north, east);
 }
 
 /* Heading error in sine form about the earth vertical (positive: turn the estimate clockwise
  * seen from above, i.e. toward east): the z component of (measured horizontal unit vector) x
  * (magnetic north, declination east positive). Returns 0 if the sample carries no heading. */
 static int heading_error(DcmState *state, const DcmParams *p, const DcmInputs *in,
-                         const double omega_gyro[3], double *sine_error) {
+                         const double omega_gyro[3], const double *down_earth, double *sine_error) {
     double north, east;
-    if (!sample_direction(state, p, in, omega_gyro, &north, &east)) return 0;
+    if (!sample_direction(state, p, in, omega_gyro, down_earth, &north, &east)) return 0;
     const double expected_north = cos(p->magDeclination), expected_east = sin(p->magDeclination);
     *sine_error = north * expected_east - east * expected_north;
     return 1;
+}
+
+/* The accelerometer's down vector in estimated earth axes, averaged over the last revolution of
+ * the spin (2 pi / spin rate), for level_with_measured_down. Centripetal compensation errors that
+ * are fixed in body axes (in a fast roll the roll axis sits a tenth of a degree off body x, and
+ * omega x (V, 0, 0) is then about 1 m/s^2 wrong) turn with the body and cancel over a whole
+ * revolution; over part of one they would not. Returns 0, and the sample is levelled with the
+ * estimate as MatrixPilot does, when
+ *   - a revolution takes longer than the stored history (below about 70 deg/s at 200 Hz): then
+ *     nothing cancels, and the estimate's own tilt error is small anyway (seed Eq. 3);
+ *   - the down vectors scatter: their mean is shorter than MIN_LEVELLING_AGREEMENT. Measured in
+ *     fastrot's glider flights: a 500 deg/s rolling dive 0.92-0.99 from its second second on; a
+ *     spin at 45 deg angle of attack, where omega x (V, 0, 0) is tens of m/s^2 wrong, 0.16-0.28,
+ *     and its entry passes through 0.5-0.8. Levelling with such an accelerometer steers the
+ *     heading by its error (the spin's heading error rose from 20 to 27 deg with a bound of 0.5). */
+static int levelling_down(const DcmState *state, double spin_rate, double down_earth[3]) {
+    const double start = state->time - 2.0 * DCM_PI / spin_rate; /* -inf at a zero rate */
+    int first = -1, steps = 0;
+    for (int age = 0; age < state->historyCount; ++age) {
+        const int entry = (state->historyHead - age + DCM_HISTORY_LENGTH) % DCM_HISTORY_LENGTH;
+        if (state->historyTime[entry] < start) break;
+        first = entry;
+        ++steps;
+    }
+    if (first < 0 || steps == state->historyCount) return 0; /* history shorter than a revolution */
+    for (int i = 0; i < 3; ++i)
+        down_earth[i] = state->downEarthTotal[i] - state->historyDownTotal[first][i];
+    return norm3(down_earth) >= MIN_LEVELLING_AGREEMENT * steps;
 }
 
 /* ------------------------------------------------------------------------------------------ */
@@ -494,7 +570,7 @@ static int heading_error(DcmState *state, const DcmParams *p, const DcmInputs *i
 static int set_heading(DcmState *state, const DcmParams *p, const DcmInputs *in,
                        const double omega_gyro[3]) {
     double north, east;
-    if (!sample_direction(state, p, in, omega_gyro, &north, &east)) return 0;
+    if (!sample_direction(state, p, in, omega_gyro, NULL, &north, &east)) return 0;
     rotate_about_vertical(state->R, p->magDeclination - atan2(east, north));
     state->headingInitialised = 1;
     state->historyCount = 0;
@@ -598,14 +674,21 @@ DcmStatus dcm_step(DcmState *state, const DcmParams *p, const DcmInputs *in, dou
     double e_rp[3] = {0.0, 0.0, 0.0};
     double down_measured[3];
     track_forward_acceleration(state, p, in, h);
-    if (measured_down(state, in, omega_gyro, down_measured)) cross3(down_measured, state->R[2], e_rp);
+    if (measured_down(state, in, omega_gyro, down_measured)) {
+        cross3(down_measured, state->R[2], e_rp);
+        double down_earth[3];
+        times(state->R, down_measured, down_earth);
+        for (int i = 0; i < 3; ++i) state->downEarthTotal[i] += down_earth[i];
+    }
 
     /* Heading error: recomputed at each new magnetometer sample and held (as a sine about the
      * earth vertical) until the next one, as MatrixPilot does. A zero or vertical field clears
      * it: no yaw correction until a usable sample arrives. */
     if (new_mag_sample) {
         double sine_error;
-        const int usable = heading_error(state, p, in, omega_gyro, &sine_error);
+        double down_earth[3];
+        const int level = p->magLevelFromAccel && levelling_down(state, spin_rate, down_earth);
+        const int usable = heading_error(state, p, in, omega_gyro, level ? down_earth : NULL, &sine_error);
         state->yawErrorEarth = usable ? sine_error : 0.0;
     }
     /* About the earth vertical, in body axes: R^T (0, 0, e) = e * (R's bottom row). */

@@ -42,6 +42,7 @@ typedef struct {
     double magLatency;             /* s                                          */
     double magDeclination;         /* rad, east positive                         */
     double forwardAccelerationTau; /* s, filter of d(airspeed)/dt (0: no forward-acceleration compensation) */
+    int magLevelFromAccel;         /* level magnetometer samples with the accelerometer's down */
 } DcmParams;
 
 /* One IMU sample. */
@@ -103,6 +104,8 @@ typedef struct {
     int haveMagCount;
     double historyTime[DCM_HISTORY_LENGTH];
     double historyR[DCM_HISTORY_LENGTH][3][3];
+    double downEarthTotal[3]; /* running sum of the accelerometer's down in estimated earth axes  */
+    double historyDownTotal[DCM_HISTORY_LENGTH][3]; /* downEarthTotal as each entry was stored    */
     int historyHead;          /* index of the newest entry  */
     int historyCount;         /* number of valid entries    */
     DcmOutputs out;           /* outputs of the last step   */

@@ -130,6 +130,10 @@ _PARAMETERS = [
     _real_parameter("forwardAccelerationTau", "s", 0.25, 0.0, 10.0,
                     "Time constant of the two filter stages that differentiate the airspeed to remove the "
                     "forward acceleration from the accelerometer (MatrixPilot uses the GPS speed); 0: none"),
+    _switch("magLevelFromAccel",
+            "Level each magnetometer sample with the accelerometer's down vector (averaged since the previous "
+            "sample) instead of the estimate's own tilt, so that a tilt error does not read as tan(dip) times "
+            "as much heading error (fastrot's addition, not in the seed)"),
 ]
 
 _DCM = [

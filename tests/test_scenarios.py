@@ -15,10 +15,11 @@ SCENARIOS = sorted((Path(__file__).resolve().parent.parent / "scenarios").glob("
 #: scenario name -> why its thresholds are not met (measured; see the issue notes)
 KNOWN_FAILURES: dict[str, str] = {
     "rolling_dive": (
-        "measured (seed 11): rotation-transient max 26.9 deg (target 16.7): the 5 % roll-gyro error at "
-        "460-500 deg/s against the x10 gain alone gives 16-17 deg, and the roll entry's sideslip wobble "
-        "(+-1.4 deg) puts the accelerometer's down 10-45 deg off, which the boosted gain feeds in; settled max "
-        "3.8 deg (target 3) in the first second after 10 s of roll, with the roll gain still 0.5 % off; "
+        "measured (seed 11): rotation-transient max 19.0 deg (target 16.7; 26.9 without magLevelFromAccel): the "
+        "5 % roll-gyro error at 440 deg/s against the x8.8 gain alone gives 17.0 deg (the seed's 16.7 is the "
+        "linearised value at 500 deg/s), and in the roll entry the accelerometer's down, averaged over a "
+        "revolution, is still 13 deg off; settled max 3.6 deg (target 3) at 10.25 s into the roll, with the roll "
+        "gain still 0.44 % off (calibration tau 5 s; 3.5 s would give 2.2 deg, but that is tuning to the target); "
         "dizziness 5.0 deg (target 2): the 4 g pull-out inside the 10 s window turns 76 deg of pitch through "
         "the uncalibrated -3 % pitch gyro (1.3 deg of it) at 1.4 deg angle of attack, where the "
         "omega x (V,0,0) compensation is 1.9 m/s^2 off"

@@ -32,6 +32,7 @@ DCM_2010 = {
     "gyroCalibration": False,
     "rotationUpdate": 2,
     "magLatencyCompensation": False,
+    "magLevelFromAccel": False,
     "magLatency": 0.0,
 }
 

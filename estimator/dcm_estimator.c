@@ -16,7 +16,7 @@
  *      addition, magLevelFromAccel);
  *   6. PI drift compensation: omega_P = boost (kp e), d omega_I/dt = ki e unless dizzy-proof
  *      frozen;
- *   7. gyro gain calibration (Eq. 7);
+ *   7. gyro gain calibration (Eq. 7), paused while the accelerometer's down vectors scatter;
  *   8. rotation update R <- R U(theta), theta = (Omega + omega_P + omega_I) h (Eq. 8 / Eq. 9 /
  *      exact), then renormalisation; the gyro part of theta carries the rate's trend over the
  *      step (see gyro_angle);
@@ -50,10 +50,10 @@
  * its length points almost straight up or down: its heading is meaningless, so it is skipped. */
 #define MIN_HORIZONTAL_FIELD_FRACTION 0.01
 
-/* The accelerometer's down vectors over a revolution are trusted for levelling the magnetometer
- * only if their mean is at least this long (unit vectors spread by about 37 deg; see
- * levelling_down). */
-#define MIN_LEVELLING_AGREEMENT 0.8
+/* The accelerometer's down vectors over a revolution are trusted (for levelling the magnetometer
+ * and for the gyro calibration) only if their mean is at least this long: unit vectors spread by
+ * about 37 deg (see revolution_down). */
+#define MIN_ACCEL_AGREEMENT 0.8
 
 /* Steps longer than this are refused: nothing an IMU produces, and it keeps every product of
  * rates and h far from overflow. */
@@ -472,7 +472,7 @@ static int measured_down(const DcmState *state, const DcmInputs *in, const doubl
  * deg from the vertical (tests/test_mag_levelling.py; the flagship's transient went from 26.9 to
  * 19.0 deg). Levelled with the accelerometer, the sample carries only the estimate's heading
  * error. The accelerometer's own error leaks in instead, by the same tan(dip), but averaged over a
- * revolution (levelling_down), where body-fixed errors cancel. The estimate's error changes slowly
+ * revolution (revolution_down), where body-fixed errors cancel. The estimate's error changes slowly
  * in earth axes, so the correction measured now holds for the sample's (earlier) instant too. */
 static int level_with_measured_down(const double down_earth[3], double vector[3]) {
     const double length = norm3(down_earth);
@@ -531,20 +531,17 @@ static int heading_error(DcmState *state, const DcmParams *p, const DcmInputs *i
     return 1;
 }
 
-/* The accelerometer's down vector in estimated earth axes, averaged over the last revolution of
- * the spin (2 pi / spin rate), for level_with_measured_down. Centripetal compensation errors that
- * are fixed in body axes (in a fast roll the roll axis sits a tenth of a degree off body x, and
- * omega x (V, 0, 0) is then about 1 m/s^2 wrong) turn with the body and cancel over a whole
- * revolution; over part of one they would not. Returns 0, and the sample is levelled with the
- * estimate as MatrixPilot does, when
- *   - a revolution takes longer than the stored history (below about 70 deg/s at 200 Hz): then
- *     nothing cancels, and the estimate's own tilt error is small anyway (seed Eq. 3);
- *   - the down vectors scatter: their mean is shorter than MIN_LEVELLING_AGREEMENT. Measured in
- *     fastrot's glider flights: a 500 deg/s rolling dive 0.92-0.99 from its second second on; a
- *     spin at 45 deg angle of attack, where omega x (V, 0, 0) is tens of m/s^2 wrong, 0.16-0.28,
- *     and its entry passes through 0.5-0.8. Levelling with such an accelerometer steers the
- *     heading by its error (the spin's heading error rose from 20 to 27 deg with a bound of 0.5). */
-static int levelling_down(const DcmState *state, double spin_rate, double down_earth[3]) {
+/* The accelerometer's down vector in estimated earth axes, summed over the last revolution of the
+ * spin (2 pi / spin rate). Centripetal compensation errors that are fixed in body axes (in a fast
+ * roll the roll axis sits a tenth of a degree off body x, and omega x (V, 0, 0) is then about
+ * 1 m/s^2 wrong) turn with the body and cancel over a whole revolution; over part of one they
+ * would not. Returns how well the down vectors agree, the length of their mean (1: all alike), or
+ * -1 if a revolution takes longer than the stored history (below about 70 deg/s at 200 Hz).
+ *
+ * Measured in fastrot's glider flights: a 500 deg/s rolling dive 0.92-0.99 from its second
+ * second on; a spin at 45 deg angle of attack, where omega x (V, 0, 0) is tens of m/s^2 wrong,
+ * 0.16-0.28, and its entry passes through 0.5-0.8. */
+static double revolution_down(const DcmState *state, double spin_rate, double down_earth[3]) {
     const double start = state->time - 2.0 * DCM_PI / spin_rate; /* -inf at a zero rate */
     int first = -1, steps = 0;
     for (int age = 0; age < state->historyCount; ++age) {
@@ -553,10 +550,10 @@ static int levelling_down(const DcmState *state, double spin_rate, double down_e
         first = entry;
         ++steps;
     }
-    if (first < 0 || steps == state->historyCount) return 0; /* history shorter than a revolution */
+    if (first < 0 || steps == state->historyCount) return -1.0;
     for (int i = 0; i < 3; ++i)
         down_earth[i] = state->downEarthTotal[i] - state->historyDownTotal[first][i];
-    return norm3(down_earth) >= MIN_LEVELLING_AGREEMENT * steps;
+    return norm3(down_earth) / steps;
 }
 
 /* ------------------------------------------------------------------------------------------ */
@@ -667,7 +664,11 @@ DcmStatus dcm_step(DcmState *state, const DcmParams *p, const DcmInputs *in, dou
         boost = clamp(spin_rate / p->gainBoostStart, 1.0, max_boost);
     }
     const int frozen = p->dizzyProof && spin_rate > p->spinRateLimit;
-    const int calibrating = p->gyroCalibration && spin_rate > p->gyroCalibrationMinRate;
+    /* Eq. 7 takes the proportional feedback for the gyro error; that holds only while the
+     * reference vectors are right, so the calibration also pauses while the accelerometer's down
+     * vectors scatter over a revolution (revolution_down, judged at each magnetometer sample). */
+    const int calibrating = p->gyroCalibration && spin_rate > p->gyroCalibrationMinRate &&
+                            !state->accelScattered;
 
     /* Roll-pitch error e_rp = d_meas x d_est (Eq. 1's feedback term, with d_est = R's bottom
      * row, the seed's rmat[6..8]). */
@@ -687,7 +688,13 @@ DcmStatus dcm_step(DcmState *state, const DcmParams *p, const DcmInputs *in, dou
     if (new_mag_sample) {
         double sine_error;
         double down_earth[3];
-        const int level = p->magLevelFromAccel && levelling_down(state, spin_rate, down_earth);
+        const double agreement = revolution_down(state, spin_rate, down_earth);
+        state->accelScattered = agreement >= 0.0 && agreement < MIN_ACCEL_AGREEMENT;
+        /* Levelled only with an accelerometer whose errors cancelled over a revolution: below
+         * that rate nothing cancels (and the estimate's own tilt error is small, seed Eq. 3);
+         * with scattered down vectors levelling would steer the heading by their error (a spin's
+         * heading error rose from 20 to 27 deg with a bound of 0.5 instead of 0.8). */
+        const int level = p->magLevelFromAccel && agreement >= MIN_ACCEL_AGREEMENT;
         const int usable = heading_error(state, p, in, omega_gyro, level ? down_earth : NULL, &sine_error);
         state->yawErrorEarth = usable ? sine_error : 0.0;
     }

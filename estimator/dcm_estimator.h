@@ -106,6 +106,8 @@ typedef struct {
     double historyR[DCM_HISTORY_LENGTH][3][3];
     double downEarthTotal[3]; /* running sum of the accelerometer's down in estimated earth axes  */
     double historyDownTotal[DCM_HISTORY_LENGTH][3]; /* downEarthTotal as each entry was stored    */
+    int accelScattered;       /* 1 if the down vectors scattered over the last revolution, as
+                                 judged at the last magnetometer sample                           */
     int historyHead;          /* index of the newest entry  */
     int historyCount;         /* number of valid entries    */
     DcmOutputs out;           /* outputs of the last step   */

@@ -6,7 +6,10 @@ The case where it matters is the flagship's: a fast rotation about an axis tilte
 error on that axis. The error then has a tilt part as well as a heading part, and MatrixPilot's
 heading error, taken from the sample projected through the estimate, adds tan(dip) times the tilt
 part. These streams are exact (a rigid rotation about a fixed earth axis), with a perfect
-accelerometer, so the only errors are the gyro's scale error and the estimator's response to it."""
+accelerometer, so the only errors are the gyro's scale error and the estimator's response to it.
+
+The accelerometer's down vectors averaged over a revolution also decide whether it is trusted at
+all: scattered, it levels nothing and the gyro calibration (Eq. 7) pauses."""
 
 from __future__ import annotations
 
@@ -103,3 +106,23 @@ def test_the_switch_is_checked():
 
     with pytest.raises(ParameterError, match="magLevelFromAccel"):
         Estimator({"magLevelFromAccel": 2})
+
+
+def test_gyro_calibration_pauses_while_the_accelerometer_scatters():
+    """Eq. 7 takes the proportional feedback for the gyro error, which holds only with a right
+    reference. With the scattered accelerometer above, the calibration stops once the first
+    magnetometer sample has judged a revolution (0.72 s at 500 deg/s) and the gains hold; with the
+    true accelerometer it keeps learning the 5 % error."""
+    time, samples, mag_count, attitude, h = tilted_axis_roll(30.0, duration=10.0)
+    clean = samples.copy()
+    samples[:, 4] += 3.0 * STANDARD_GRAVITY
+    calibrating = {**PARAMETERS, "gyroCalibration": True, "magLevelFromAccel": True}
+    with Estimator(calibrating) as estimator:
+        scattered = estimator.run(samples, mag_count, h)
+    with Estimator(calibrating) as estimator:
+        trusted = estimator.run(clean, mag_count, h)
+    judged = time > 1.0
+    assert not scattered["calibrating"][judged].any()
+    assert np.ptp(scattered["gyro_gain"][judged], axis=0).max() == 0.0
+    assert trusted["calibrating"][judged].all()
+    assert trusted["gyro_gain"][-1, 0] < 0.99  # on its way from 1 to 1 / 1.05

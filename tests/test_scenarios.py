@@ -25,11 +25,13 @@ KNOWN_FAILURES: dict[str, str] = {
         "omega x (V,0,0) compensation is 1.9 m/s^2 off"
     ),
     "three_axis": (
-        "measured (seed 15): pitch gain -4.2 % and yaw gain -6.4 % off (targets 0.1 % / 0.5 %): the spin at 44 deg "
-        "angle of attack leaves the compensated accelerometer 38 m/s^2 off (down 74 deg wrong), driving the yaw "
-        "gain onto its -10 % clamp; in the loops the x1.5 boost and the lift-induced compensation error "
-        "(4-6 m/s^2, down 23-34 deg wrong) leave the attitude 20-40 deg off, so the proportional feedback is not "
-        "the gyro error and the pitch gain wanders; the roll gain (0.03 %) passes"
+        "measured (seed 15): pitch gain -3.8 % and yaw gain +2.9 % off (targets 0.1 % / 0.5 %; -4.2 % and -6.4 % "
+        "before the calibration paused on a scattered accelerometer): in the spin at 44 deg angle of attack the "
+        "compensated accelerometer is 38 m/s^2 off, its down vectors scatter (mean 0.16-0.28) and the "
+        "calibration pauses, so the yaw gain keeps what the entry taught it; the loops turn at 60-70 deg/s, too "
+        "slowly for a revolution to fit the 5 s history, and their x1.5 boost and lift-induced compensation "
+        "error (4-6 m/s^2, down 23-34 deg wrong) leave the attitude 20-35 deg off, so the proportional feedback "
+        "is not the gyro error and the pitch gain wanders; the roll gain (0.008 %) passes"
     ),
 }
 

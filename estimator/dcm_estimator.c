@@ -12,8 +12,8 @@
  *      feeding the feedback into the boost would be positive feedback);
  *   4. roll-pitch error e_rp = d_meas x d_est (accelerometer against the DCM's bottom row);
  *   5. heading error e_yaw from the magnetometer, recomputed at each new sample and held; the
- *      sample is levelled with the accelerometer's down since the previous one (fastrot's
- *      addition, magLevelFromAccel);
+ *      sample is levelled with the accelerometer's down averaged over the last revolution
+ *      (fastrot's addition, magLevelFromAccel);
  *   6. PI drift compensation: omega_P = boost (kp e), d omega_I/dt = ki e unless dizzy-proof
  *      frozen;
  *   7. gyro gain calibration (Eq. 7), paused while the accelerometer's down vectors scatter;

@@ -241,9 +241,12 @@ void dcm_default_params(DcmParams *params) {
     /* Seed, "Magnetometer Latency": "In the case of MatrixPilot, the latency is 0.085 seconds." */
     params->magLatency = 0.085;
     params->magDeclination = 0.0;
-    /* MatrixPilot removes the forward acceleration it differentiates from GPS speed (4 Hz); two
-     * 0.25 s stages smooth a noisy airspeed as much, with about 0.5 s of lag (estimate). */
-    params->forwardAccelerationTau = 0.25;
+    /* Bandwidth of the airspeed's part of the forward acceleration (track_forward_acceleration).
+     * The accelerometer carries the fast part, so this only trades airspeed noise against how
+     * quickly an accelerometer offset is learnt. Measured: 0.25 s leaves 0.055 deg (std) of pitch
+     * noise at constant speed with 0.3 m/s of airspeed noise, 0.35 s 0.047 deg, and the flagship's
+     * figures move by less than 0.1 deg between the two; 0.5 s costs the spin (dizziness 17 -> 20). */
+    params->forwardAccelerationTau = 0.35;
     /* fastrot's addition (not in the seed or MatrixPilot): see level_with_measured_down. */
     params->magLevelFromAccel = 1;
 }
@@ -416,28 +419,35 @@ static void attitude_at(DcmState *state, double when, const double omega_gyro[3]
 /* ------------------------------------------------------------------------------------------ */
 /* Sensor errors.                                                                              */
 
-/* The forward acceleration dV/dt of the airspeed input, as MatrixPilot takes it from the GPS
- * speed: the airspeed through a first-order low-pass of time constant tau, differentiated, and
- * that rate through a second stage of the same tau (differentiating the raw, noisy airspeed at
- * 200 Hz would give tens of m/s^2 of noise). No airspeed (0) or tau = 0: no compensation. */
+/* The forward acceleration dV/dt along body x, for the compensation in measured_down. MatrixPilot
+ * differentiates its GPS speed; differentiating the noisy airspeed needs heavy filtering, and a
+ * filter lags (two 0.25 s stages lagged a 4 g pull-out's -5.4 m/s^2 by 2 m/s^2, 9 deg of "down").
+ * So the fast part comes from the accelerometer itself: a_x = accel_x + g R[2][0] is dV/dt exactly
+ * when the estimated attitude is right (the specific force plus gravity along body x), and as quick
+ * as the accelerometer. Its error (g times the estimate's pitch error, the accelerometer's offset
+ * and misalignment) is slow, and the airspeed measures it: a critically damped observer of the
+ * airspeed V and of that offset b, with bandwidth 1 / tau,
+ *     e = V_air - V,   b' = e / tau^2,   V' = a_x + b + 2 e / tau,   dV/dt = a_x + b,
+ * lets the airspeed noise reach dV/dt only through the integrator b. Pitch stays observable: b / g
+ * is the estimate's pitch error, seen with a lag of about tau. A tau below the step is taken as one
+ * step (the explicit update needs h / tau <= 1). No airspeed (0) or tau = 0: no compensation. */
 static void track_forward_acceleration(DcmState *state, const DcmParams *p, const DcmInputs *in, double h) {
-    const double tau = p->forwardAccelerationTau;
-    if (!(in->airspeed > 0.0) || !(tau > 0.0)) {
+    if (!(in->airspeed > 0.0) || !(p->forwardAccelerationTau > 0.0)) {
         state->haveAirspeed = 0;
         state->forwardAcceleration = 0.0;
         return;
     }
+    const double accel_x = in->accel[0] + STANDARD_GRAVITY * state->R[2][0];
     if (!state->haveAirspeed) {
-        state->airspeedFiltered = in->airspeed;
-        state->forwardAcceleration = 0.0;
+        state->airspeedEstimate = in->airspeed;
+        state->forwardAccelerationOffset = 0.0;
         state->haveAirspeed = 1;
-        return;
     }
-    const double weight = h / (tau + h);
-    const double previous = state->airspeedFiltered;
-    state->airspeedFiltered += weight * (in->airspeed - previous);
-    const double rate = (state->airspeedFiltered - previous) / h;
-    state->forwardAcceleration += weight * (rate - state->forwardAcceleration);
+    const double tau = fmax(p->forwardAccelerationTau, h);
+    const double error = in->airspeed - state->airspeedEstimate;
+    state->forwardAccelerationOffset += h * error / (tau * tau);
+    state->forwardAcceleration = accel_x + state->forwardAccelerationOffset;
+    state->airspeedEstimate += h * (state->forwardAcceleration + 2.0 * error / tau);
 }
 
 /* Measured "down" in body axes from the accelerometer: d_meas = -a/|a| with the flight's own

@@ -97,8 +97,9 @@ typedef struct {
     double previousGyro[3];   /* raw gyro of the last accepted sample, for the rate trend         */
     double previousGyroTime;  /* s, when it was taken                                             */
     int havePreviousGyro;
-    double airspeedFiltered;  /* m/s, airspeed through the first filter stage                     */
-    double forwardAcceleration; /* m/s^2, its filtered rate of change (second stage)              */
+    double airspeedEstimate;  /* m/s, the forward-acceleration observer's airspeed                */
+    double forwardAccelerationOffset; /* m/s^2, its estimate of dV/dt - (accel_x + g R[2][0])     */
+    double forwardAcceleration; /* m/s^2, dV/dt along body x                                      */
     int haveAirspeed;
     int32_t lastMagCount;
     int haveMagCount;

@@ -128,9 +128,10 @@ _PARAMETERS = [
                     "Magnetometer latency (MatrixPilot's HMC5843: 0.085 s)"),
     _real_parameter("magDeclination", "rad", 0.0, -math.pi, math.pi,
                     "Magnetic declination, east positive"),
-    _real_parameter("forwardAccelerationTau", "s", 0.25, 0.0, 10.0,
-                    "Time constant of the two filter stages that differentiate the airspeed to remove the "
-                    "forward acceleration from the accelerometer (MatrixPilot uses the GPS speed); 0: none"),
+    _real_parameter("forwardAccelerationTau", "s", 0.35, 0.0, 10.0,
+                    "Time constant of the observer that takes the forward acceleration (removed from the "
+                    "accelerometer) from the accelerometer's own x reading and corrects it slowly with the "
+                    "airspeed (MatrixPilot differentiates the GPS speed); 0: none"),
     _switch("magLevelFromAccel",
             "Level each magnetometer sample with the accelerometer's down vector (averaged since the previous "
             "sample) instead of the estimate's own tilt, so that a tilt error does not read as tan(dip) times "

@@ -1,5 +1,6 @@
 """MatrixPilot's forward-acceleration compensation: while the airspeed changes, the accelerometer
-feels dV/dt along the body x axis besides gravity; the estimator removes it (forwardAccelerationTau)."""
+feels dV/dt along the body x axis besides gravity; the estimator removes it (forwardAccelerationTau:
+the accelerometer's own x reading, corrected slowly with the airspeed)."""
 
 import numpy as np
 import pytest
@@ -25,8 +26,9 @@ def accelerating_level_flight(acceleration, seconds=6.0, airspeed_noise=0.0, see
     return samples, mag_count
 
 
-def pitch_error_deg(parameters, acceleration, **stream):
-    samples, mag_count = accelerating_level_flight(acceleration, **stream)
+def pitch_error_deg(parameters, acceleration, samples=None, mag_count=None, **stream):
+    if samples is None:
+        samples, mag_count = accelerating_level_flight(acceleration, **stream)
     with Estimator(parameters) as estimator:
         result = estimator.run(samples, mag_count, 1.0 / RATE_HZ)
     return np.degrees(np.abs(result["euler"][:, 1]))
@@ -34,13 +36,33 @@ def pitch_error_deg(parameters, acceleration, **stream):
 
 def test_compensation_keeps_the_level_attitude_while_speeding_up():
     # 6 m/s² of acceleration read as gravity would tilt "down" by atan(6/9.8) = 31°; the kp 0.15
-    # loop drags the estimate 18° toward that in 5 s. Compensated, only the filters' lag at the
-    # sudden onset (≈0.5 s of a part of 6 m/s²) leaks through, and it decays again.
+    # loop drags the estimate 18° toward that in 5 s. Compensated, the sudden onset is seen at once
+    # through the accelerometer's own x reading (a filter on the airspeed's derivative alone lagged
+    # it by ≈0.5 s and let about 2° through); what is left is airspeed noise, and it decays again.
     compensated = pitch_error_deg({}, 6.0, airspeed_noise=0.3)
     uncompensated = pitch_error_deg({"forwardAccelerationTau": 0.0}, 6.0, airspeed_noise=0.3)
     assert uncompensated.max() > 15.0
-    assert compensated.max() < 3.0
+    assert compensated.max() < 0.3
     assert compensated[-1] < 0.8 * compensated.max()  # and it decays (at the kp loop's 1/0.15 s)
+    # without airspeed noise the attitude stays exact: a_x is then the true dV/dt
+    assert pitch_error_deg({}, 6.0).max() < 1e-6
+
+
+def test_pitch_stays_observable():
+    # The fast part of dV/dt comes from the accelerometer with the estimate's gravity removed, so a
+    # pitch error of the estimate would hide itself in it; the airspeed reveals it (the observer's
+    # offset). Start 5° nose-up (the first sample is bumped) in steady flight: the error must decay
+    # at the kp loop's rate, as it does without forward compensation.
+    samples, mag_count = accelerating_level_flight(0.0, seconds=30.0)
+    samples[0, 3] = -GRAVITY * np.sin(np.radians(5.0))
+    samples[0, 5] = -GRAVITY * np.cos(np.radians(5.0))
+    errors = {}
+    for tau in (0.35, 0.0):
+        errors[tau] = pitch_error_deg({"forwardAccelerationTau": tau}, 0.0, seconds=30.0, samples=samples,
+                                      mag_count=mag_count)
+    assert errors[0.35][0] == pytest.approx(5.0, abs=0.01)
+    assert errors[0.35][-1] < 1.0  # from 5° in 30 s (without compensation: 0.76°)
+    assert errors[0.35][-1] == pytest.approx(errors[0.0][-1], abs=0.1)
 
 
 def test_constant_speed_with_noisy_airspeed_is_not_disturbed():

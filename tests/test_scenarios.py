@@ -15,23 +15,18 @@ SCENARIOS = sorted((Path(__file__).resolve().parent.parent / "scenarios").glob("
 #: scenario name -> why its thresholds are not met (measured; see the issue notes)
 KNOWN_FAILURES: dict[str, str] = {
     "rolling_dive": (
-        "measured (seed 11): rotation-transient max 19.0 deg (target 16.7; 26.9 without magLevelFromAccel): the "
-        "5 % roll-gyro error at 440 deg/s against the x8.8 gain alone gives 17.0 deg (the seed's 16.7 is the "
-        "linearised value at 500 deg/s), and in the roll entry the accelerometer's down, averaged over a "
-        "revolution, is still 13 deg off; settled max 3.6 deg (target 3) at 10.25 s into the roll, with the roll "
-        "gain still 0.44 % off (calibration tau 5 s; 3.5 s would give 2.2 deg, but that is tuning to the target); "
-        "dizziness 5.0 deg (target 2): the 4 g pull-out inside the 10 s window turns 76 deg of pitch through "
-        "the uncalibrated -3 % pitch gyro (1.3 deg of it) at 1.4 deg angle of attack, where the "
-        "omega x (V,0,0) compensation is 1.9 m/s^2 off"
+        "measured (seed 11): the transient target is met (16.6 deg; 26.9 before magLevelFromAccel, 19.0 before "
+        "the accelerometer-fed forward acceleration); settled max 3.5 deg (target 3) at 10.25 s into the roll, "
+        "with the roll gain still 0.44 % off (calibration tau 5 s; 3.5 s would meet it, but that is tuning to "
+        "the target); dizziness 2.4 deg (target 2): the roll's stop and the 4 g pull-out inside the 10 s window "
+        "turn through the uncalibrated -3 % pitch gyro, with 1.5 deg of misalignment on top"
     ),
     "three_axis": (
-        "measured (seed 15): pitch gain -3.8 % and yaw gain +2.9 % off (targets 0.1 % / 0.5 %; -4.2 % and -6.4 % "
-        "before the calibration paused on a scattered accelerometer): in the spin at 44 deg angle of attack the "
-        "compensated accelerometer is 38 m/s^2 off, its down vectors scatter (mean 0.16-0.28) and the "
-        "calibration pauses, so the yaw gain keeps what the entry taught it; the loops turn at 60-70 deg/s, too "
-        "slowly for a revolution to fit the 5 s history, and their x1.5 boost and lift-induced compensation "
-        "error (4-6 m/s^2, down 23-34 deg wrong) leave the attitude 20-35 deg off, so the proportional feedback "
-        "is not the gyro error and the pitch gain wanders; the roll gain (0.008 %) passes"
+        "measured (seed 15): pitch gain 0.59 % and yaw gain 3.0 % off (targets 0.1 % / 0.5 %): in the spin at 44 "
+        "deg angle of attack the compensated accelerometer is 38 m/s^2 off, its down vectors scatter (mean "
+        "0.16-0.28) and the calibration pauses, so the yaw gain keeps what the spin entry taught it; the loops "
+        "turn at 60-70 deg/s with a x1.5 boost and lift-induced compensation errors (omega x (V,0,0) with V off "
+        "body x), so the pitch gain gets within 0.6 % but not 0.1 %; the roll gain (0.008 %) passes"
     ),
 }
 

@@ -245,7 +245,8 @@ void dcm_default_params(DcmParams *params) {
      * The accelerometer carries the fast part, so this only trades airspeed noise against how
      * quickly an accelerometer offset is learnt. Measured: 0.25 s leaves 0.055 deg (std) of pitch
      * noise at constant speed with 0.3 m/s of airspeed noise, 0.35 s 0.047 deg, and the flagship's
-     * figures move by less than 0.1 deg between the two; 0.5 s costs the spin (dizziness 17 -> 20). */
+     * figures move by less than 0.1 deg between the two; at 0.5 s the spin's recovery loses 1.27 times
+     * the altitude of the truth-flown one (bound 1.10). */
     params->forwardAccelerationTau = 0.35;
     /* fastrot's addition (not in the seed or MatrixPilot): see level_with_measured_down. */
     params->magLevelFromAccel = 1;

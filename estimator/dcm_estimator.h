@@ -41,7 +41,7 @@ typedef struct {
     int magLatencyCompensation;    /* use the attitude at the magnetometer's sample instant */
     double magLatency;             /* s                                          */
     double magDeclination;         /* rad, east positive                         */
-    double forwardAccelerationTau; /* s, filter of d(airspeed)/dt (0: no forward-acceleration compensation) */
+    double forwardAccelerationTau; /* s, forward-acceleration observer (0: no forward-acceleration compensation) */
     int magLevelFromAccel;         /* level magnetometer samples with the accelerometer's down */
 } DcmParams;
 

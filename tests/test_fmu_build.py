@@ -114,17 +114,20 @@ def test_fmpy_compile_rebuilds_from_the_shipped_sources(fmi_version, tmp_path):
     """`fmpy compile` (CMake, from sources/ and the description's source list) builds a binary
     that gives the same outputs. Its binary does not link libm (fmpy compile ignores libraries,
     see FIELD_NOTES); it loads here because the Python process has libm already."""
+    # The binary is left out, so the one in the result can only come from fmpy compile. (Replacing
+    # an existing one is not reliable: CMake's install skips a file whose time differs from the new
+    # one's by less than a second, and fmpy compile extracts the FMU just before it builds.)
     rebuilt = tmp_path / "Rebuilt.fmu"
-    shutil.copyfile(fmu.build(fmi_version), rebuilt)
-    with zipfile.ZipFile(rebuilt) as archive:
-        original_binary = next(archive.read(n) for n in archive.namelist() if n.endswith(".so"))
+    with zipfile.ZipFile(fmu.build(fmi_version)) as original, zipfile.ZipFile(rebuilt, "w") as stripped:
+        for name in original.namelist():
+            if not name.endswith(".so"):
+                stripped.writestr(name, original.read(name))
     fmpy_command = [shutil.which("fmpy")] if shutil.which("fmpy") else [sys.executable, "-m", "fmpy"]
     completed = subprocess.run([*fmpy_command, "compile", str(rebuilt)], capture_output=True, text=True,
                                timeout=300, cwd=tmp_path)
     assert completed.returncode == 0, completed.stdout + completed.stderr
     with zipfile.ZipFile(rebuilt) as archive:
-        new_binary = next(archive.read(n) for n in archive.namelist() if n.endswith(".so"))
-    assert new_binary != original_binary, "fmpy compile did not replace the binary"
+        assert any(n.endswith(".so") for n in archive.namelist()), "fmpy compile built no binary"
     with Estimator(fmi_version=fmi_version) as built, Estimator(fmi_version=fmi_version, fmu_path=rebuilt) as compiled:
         expected = built.run(STREAM.samples, STREAM.mag_count, STREAM.h)
         result = compiled.run(STREAM.samples, STREAM.mag_count, STREAM.h)

@@ -16,7 +16,8 @@
  *      (fastrot's addition, magLevelFromAccel);
  *   6. PI drift compensation: omega_P = boost (kp e), d omega_I/dt = ki e unless dizzy-proof
  *      frozen;
- *   7. gyro gain calibration (Eq. 7), paused while the accelerometer's down vectors scatter;
+ *   7. gyro gain calibration (Eq. 7), from the magnetometer's feedback alone while the
+ *      accelerometer's down vectors scatter;
  *   8. rotation update R <- R U(theta), theta = (Omega + omega_P + omega_I) h (Eq. 8 / Eq. 9 /
  *      exact), then renormalisation; the gyro part of theta carries the rate's trend over the
  *      step (see gyro_angle);
@@ -675,11 +676,7 @@ DcmStatus dcm_step(DcmState *state, const DcmParams *p, const DcmInputs *in, dou
         boost = clamp(spin_rate / p->gainBoostStart, 1.0, max_boost);
     }
     const int frozen = p->dizzyProof && spin_rate > p->spinRateLimit;
-    /* Eq. 7 takes the proportional feedback for the gyro error; that holds only while the
-     * reference vectors are right, so the calibration also pauses while the accelerometer's down
-     * vectors scatter over a revolution (revolution_down, judged at each magnetometer sample). */
-    const int calibrating = p->gyroCalibration && spin_rate > p->gyroCalibrationMinRate &&
-                            !state->accelScattered;
+    const int calibrating = p->gyroCalibration && spin_rate > p->gyroCalibrationMinRate;
 
     /* Roll-pitch error e_rp = d_meas x d_est (Eq. 1's feedback term, with d_est = R's bottom
      * row, the seed's rmat[6..8]). */
@@ -730,11 +727,17 @@ DcmStatus dcm_step(DcmState *state, const DcmParams *p, const DcmInputs *in, dou
     }
 
     /* Gyro gain calibration, Eq. 7: the proportional feedback settles at the gyro error, so
-     * n_i P_i / |Omega| is the gain error of axis i; integrate it with time constant tau. */
+     * n_i P_i / |Omega| is the gain error of axis i; integrate it with time constant tau. That
+     * holds only for feedback from a right reference: while the accelerometer's down vectors
+     * scatter over a revolution (revolution_down, judged at each magnetometer sample) only the
+     * magnetometer's part of P is used. In a spin at 45 deg angle of attack the whole of P drove
+     * the yaw gain onto its -10 % clamp and the roll gain the wrong way; the magnetometer's part
+     * alone, about the vertical spin axis, calibrates the yaw gain to 0.2 % (three_axis). */
     if (calibrating) {
         for (int i = 0; i < 3; ++i) {
             const double axis = omega_gyro[i] / spin_rate;
-            const double gain_error = axis * omega_P[i] / spin_rate;
+            const double feedback = state->accelScattered ? boost * p->kpYaw * e_yaw[i] : omega_P[i];
+            const double gain_error = axis * feedback / spin_rate;
             state->gyroGain[i] = clamp(state->gyroGain[i] + h / p->gyroCalibrationTau * gain_error,
                                        1.0 - p->gyroGainLimit, 1.0 + p->gyroGainLimit);
         }

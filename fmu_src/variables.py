@@ -112,8 +112,8 @@ _PARAMETERS = [
                     "Spin rate where the boost starts: boost = clamp(rate/start, 1, end/start)"),
     _real_parameter("gainBoostEnd", "rad/s", 500.0 * DEG, 1e-3, 100.0,
                     "Spin rate where the boost stops growing"),
-    _switch("gyroCalibration", "Calibrate the gyro gains in flight (seed Equation 7); paused while the "
-            "accelerometer's down vectors scatter over a revolution"),
+    _switch("gyroCalibration", "Calibrate the gyro gains in flight (seed Equation 7); from the magnetometer's "
+            "feedback alone while the accelerometer's down vectors scatter over a revolution"),
     _real_parameter("gyroCalibrationTau", "s", 10.0, 1e-3, 1e6, "Time constant of the gain calibration"),
     _real_parameter("gyroCalibrationMinRate", "rad/s", 50.0 * DEG, 0.0, 100.0,
                     "Spin rate above which the gains are calibrated"),

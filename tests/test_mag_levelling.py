@@ -9,7 +9,7 @@ part. These streams are exact (a rigid rotation about a fixed earth axis), with 
 accelerometer, so the only errors are the gyro's scale error and the estimator's response to it.
 
 The accelerometer's down vectors averaged over a revolution also decide whether it is trusted at
-all: scattered, it levels nothing and the gyro calibration (Eq. 7) pauses."""
+all: scattered, it levels nothing and the gyro calibration (Eq. 7) listens to the magnetometer alone."""
 
 from __future__ import annotations
 
@@ -108,21 +108,15 @@ def test_the_switch_is_checked():
         Estimator({"magLevelFromAccel": 2})
 
 
-def test_gyro_calibration_pauses_while_the_accelerometer_scatters():
+def test_gyro_calibration_uses_the_magnetometer_alone_while_the_accelerometer_scatters():
     """Eq. 7 takes the proportional feedback for the gyro error, which holds only with a right
-    reference. With the scattered accelerometer above, the calibration stops once the first
-    magnetometer sample has judged a revolution (0.72 s at 500 deg/s) and the gains hold; with the
-    true accelerometer it keeps learning the 5 % error."""
-    time, samples, mag_count, attitude, h = tilted_axis_roll(30.0, duration=10.0)
-    clean = samples.copy()
+    reference. With the scattered accelerometer above (3 g across the roll axis), the whole of the
+    feedback drives the gain past its truth, 1 / 1.05, and on (0.94 after 40 s; pausing instead
+    would leave it at 1); the magnetometer's feedback alone brings it toward the truth from above."""
+    time, samples, mag_count, attitude, h = tilted_axis_roll(30.0, duration=40.0)
     samples[:, 4] += 3.0 * STANDARD_GRAVITY
-    calibrating = {**PARAMETERS, "gyroCalibration": True, "magLevelFromAccel": True}
-    with Estimator(calibrating) as estimator:
-        scattered = estimator.run(samples, mag_count, h)
-    with Estimator(calibrating) as estimator:
-        trusted = estimator.run(clean, mag_count, h)
-    judged = time > 1.0
-    assert not scattered["calibrating"][judged].any()
-    assert np.ptp(scattered["gyro_gain"][judged], axis=0).max() == 0.0
-    assert trusted["calibrating"][judged].all()
-    assert trusted["gyro_gain"][-1, 0] < 0.99  # on its way from 1 to 1 / 1.05
+    with Estimator({**PARAMETERS, "gyroCalibration": True, "magLevelFromAccel": True}) as estimator:
+        gain = estimator.run(samples, mag_count, h)["gyro_gain"][:, 0]
+    truth = 1.0 / (1.0 + SCALE_ERROR)
+    assert truth < gain[-1] < 0.975
+    assert gain[-1] < gain[time.size // 2] < gain[0]

@@ -22,11 +22,11 @@ KNOWN_FAILURES: dict[str, str] = {
         "turn through the uncalibrated -3 % pitch gyro, with 1.5 deg of misalignment on top"
     ),
     "three_axis": (
-        "measured (seed 15): pitch gain 0.59 % and yaw gain 3.0 % off (targets 0.1 % / 0.5 %): in the spin at 44 "
-        "deg angle of attack the compensated accelerometer is 38 m/s^2 off, its down vectors scatter (mean "
-        "0.16-0.28) and the calibration pauses, so the yaw gain keeps what the spin entry taught it; the loops "
-        "turn at 60-70 deg/s with a x1.5 boost and lift-induced compensation errors (omega x (V,0,0) with V off "
-        "body x), so the pitch gain gets within 0.6 % but not 0.1 %; the roll gain (0.008 %) passes"
+        "measured (seed 15): the final gains pass (roll 0.01 %, pitch 0.40 %, yaw 0.10 %; bound 0.5 %), but two "
+        "per-phase targets of 0.1 % do not: the yaw gain after the spin is 0.23 % off, because at 44 deg angle of "
+        "attack the compensated accelerometer is 38 m/s^2 off, its down vectors scatter and Eq. 7 hears only the "
+        "magnetometer; the pitch gain after the loops is 0.38 % off, because the loops turn at 60-70 deg/s with a "
+        "x1.5 boost and lift-induced compensation errors (omega x (V,0,0) with V off body x)"
     ),
 }
 

@@ -25,8 +25,9 @@ KNOWN_FAILURES: dict[str, str] = {
         "measured (seed 15): the final gains pass (roll 0.01 %, pitch 0.40 %, yaw 0.10 %; bound 0.5 %), but two "
         "per-phase targets of 0.1 % do not: the yaw gain after the spin is 0.23 % off, because at 44 deg angle of "
         "attack the compensated accelerometer is 38 m/s^2 off, its down vectors scatter and Eq. 7 hears only the "
-        "magnetometer; the pitch gain after the loops is 0.38 % off, because the loops turn at 60-70 deg/s with a "
-        "x1.5 boost and lift-induced compensation errors (omega x (V,0,0) with V off body x)"
+        "magnetometer; the pitch gain after the loops is 0.38 % off and wanders (-1.1 ... +0.4 % over the five "
+        "rounds), because the loops turn at 60-70 deg/s with a x1.5 boost and lift-induced compensation errors "
+        "(omega x (V,0,0) with V off body x)"
     ),
 }
 

@@ -160,6 +160,7 @@ class Controller:
         self._mode: str | None = None
         self._last_time: float | None = None
         self._pitch_rate_integral = 0.0
+        self._last_elevator = self.config["elevator_trim"]
 
     def update(
         self,
@@ -185,6 +186,11 @@ class Controller:
         entering = mode != self._mode
         self._mode = mode
 
+        commands = self._commands(mode, entering, time_s, dt, dcm, body_rate, airspeed, stick)
+        self._last_elevator = commands[1]
+        return commands
+
+    def _commands(self, mode, entering, time_s, dt, dcm, body_rate, airspeed, stick) -> tuple[float, float, float]:
         if mode == "manual":
             self.recovery_stage = None
             return clip_unit(float(stick[0])), clip_unit(float(stick[1])), clip_unit(float(stick[2]))
@@ -206,7 +212,12 @@ class Controller:
         if entering:
             self.recovered_time = None
             self.recovery_stage = RECOVERY_STAGES[0]
-            self._pitch_rate_integral = 0.0
+            # The pitch-rate loop starts from the elevator flown until now, or from the trim if that
+            # was further up: "neutral or forward stick" while the rotation is stopped, as below.
+            # From a zero-lift dive the step to the glide trim would itself be a 3 g pull while the
+            # roll is still being stopped; from a spin's full up elevator the trim unstalls the wing.
+            trim = self.config["elevator_trim"]
+            self._pitch_rate_integral = (min(self._last_elevator, trim) - trim) / scale
         return self._recover(time_s, dt, bank, pitch, roll_rate, pitch_rate, yaw_rate, scale, airspeed)
 
     # ------------------------------------------------------------------------------------------

@@ -88,6 +88,18 @@ def test_stabilize_acts_hardest_when_nearly_inverted():
     assert aileron_at_170 < aileron_at_90 < 0.0
 
 
+@pytest.mark.parametrize("flown, expected", [(-0.194, -0.194), (1.0, DEFAULT_CONFIG["elevator_trim"])])
+def test_recovery_starts_from_the_elevator_flown_or_the_trim_if_that_was_further_up(flown, expected):
+    # from a zero-lift dive (-0.194) a step to the glide trim would pull 3 g while the roll is
+    # still being stopped; a spin's full up elevator goes to the trim, which unstalls the wing
+    controller = Controller()
+    rolling = np.radians([540.0, 0.0, 0.0])
+    controller.update(0.0, "manual", attitude(0.0, -85.0), rolling, 50.0, (0.85, flown, 0.0))
+    _, elevator, _ = controller.update(0.025, "recover", attitude(0.0, -85.0), rolling, 50.0, NO_STICK)
+    assert controller.recovery_stage == "stop_rotation"
+    assert elevator == pytest.approx(expected, abs=1e-12)
+
+
 def test_recovery_first_opposes_the_rotation_and_unloads_the_wing():
     controller = Controller()
     rates = np.radians([520.0, 10.0, -80.0])

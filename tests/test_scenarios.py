@@ -15,11 +15,10 @@ SCENARIOS = sorted((Path(__file__).resolve().parent.parent / "scenarios").glob("
 #: scenario name -> why its thresholds are not met (measured; see the issue notes)
 KNOWN_FAILURES: dict[str, str] = {
     "rolling_dive": (
-        "measured (seed 11): the transient target is met (16.6 deg; 26.9 before magLevelFromAccel, 19.0 before "
-        "the accelerometer-fed forward acceleration); settled max 3.5 deg (target 3) at 10.25 s into the roll, "
-        "with the roll gain still 0.44 % off (calibration tau 5 s; 3.5 s would meet it, but that is tuning to "
-        "the target); dizziness 2.4 deg (target 2): the roll's stop and the 4 g pull-out inside the 10 s window "
-        "turn through the uncalibrated -3 % pitch gyro, with 1.5 deg of misalignment on top"
+        "measured (seed 11): every target but one is met (transient 16.6 deg, settled RMS 1.4 deg, dizziness "
+        "1.6 deg, roll gain 0.1 % in 16.8 s, level 2.9 s after the command, altitude loss 0.87 x the truth-flown "
+        "one); the settled max is 3.5 deg (target 3), at 10.25 s into the roll, with the roll gain still 0.44 % "
+        "off (calibration tau 5 s; 3.5 s would meet it, but that is tuning to the target)"
     ),
     "three_axis": (
         "measured (seed 15): the final gains pass (roll 0.01 %, pitch 0.40 %, yaw 0.10 %; bound 0.5 %), but two "

@@ -17,7 +17,8 @@
  *   6. PI drift compensation: omega_P = boost (kp e), d omega_I/dt = ki e unless dizzy-proof
  *      frozen;
  *   7. gyro gain calibration (Eq. 7), from the magnetometer's feedback alone while the
- *      accelerometer's down vectors scatter;
+ *      accelerometer's down vectors scatter, at a rate that rises with the gain boost up to
+ *      critical damping (fastrot's addition, gyroCalibrationBoost);
  *   8. rotation update R <- R U(theta), theta = (Omega + omega_P + omega_I) h (Eq. 8 / Eq. 9 /
  *      exact), then renormalisation; the gyro part of theta carries the rate's trend over the
  *      step (see gyro_angle);
@@ -235,6 +236,8 @@ void dcm_default_params(DcmParams *params) {
     /* MatrixPilot's calibration constants (FIELD_NOTES): active above 50 deg/s, tau 10 s,
      * gains within +/-10 % (the seed: "plus or minus 10 percent of the nominal calibration"). */
     params->gyroCalibrationTau = 10.0;
+    /* fastrot's addition (not in the seed or MatrixPilot): see calibration_rate. */
+    params->gyroCalibrationBoost = 1;
     params->gyroCalibrationMinRate = 50.0 * DCM_DEG;
     params->gyroGainLimit = 0.1;
     params->rotationUpdate = DCM_UPDATE_EXACT;
@@ -272,6 +275,7 @@ const char *dcm_invalid_parameter(const DcmParams *p) {
     if (!in_range(p->gainBoostEnd, 1e-9, 1e3)) return "gainBoostEnd";
     if (!is_switch(p->gyroCalibration)) return "gyroCalibration";
     if (!in_range(p->gyroCalibrationTau, 1e-9, 1e9)) return "gyroCalibrationTau";
+    if (!is_switch(p->gyroCalibrationBoost)) return "gyroCalibrationBoost";
     if (!in_range(p->gyroCalibrationMinRate, 0.0, 1e3)) return "gyroCalibrationMinRate";
     if (!in_range(p->gyroGainLimit, 0.0, 0.99)) return "gyroGainLimit";
     if (p->rotationUpdate < DCM_UPDATE_FIRST_ORDER || p->rotationUpdate > DCM_UPDATE_EXACT)
@@ -632,6 +636,29 @@ static void gyro_angle(DcmState *state, const DcmInputs *in, double h, double an
 }
 
 /* ------------------------------------------------------------------------------------------ */
+/* Gyro calibration rate.                                                                      */
+
+/* The rate r at which Eq. 7's gain errors are integrated, gain' = r n_i P_i / |Omega|. The seed
+ * uses a constant filter gain, r = 1 / tau. But P is the gyro error only once the proportional
+ * loop has caught up with it: an attitude error theta about the rotation axis grows at
+ * |Omega| delta (delta the gain error) and the loop removes it at K = boost kp, so
+ *     theta' = |Omega| delta - K theta,   delta' = -r K theta / |Omega|,
+ *     delta'' + K delta' + r K delta = 0,
+ * critically damped at r = K / 4, both roots at -K / 2. With a constant r the slow root is about
+ * r at high rates: at 500 deg/s (K = 1.5/s) and tau = 5 s it is 0.24/s, and a 5 % error takes
+ * 16.5 s to come within 0.1 %; at r = K / 4 = 0.375/s it takes 7.6 s, without overshoot.
+ * gyroCalibrationBoost therefore raises r with the boost to K / 4 where that is faster than
+ * 1 / tau. It never goes below 1 / tau: at low rates K / 4 is slow (27 s at x1), and a glider's
+ * loops at 65 deg/s calibrated its pitch gyro to 1.9 % instead of 0.3 % (three_axis). K takes
+ * the smaller of the two proportional gains, so that neither loop is driven past critical
+ * damping. (fastrot's addition, not in the seed or MatrixPilot.) */
+static double calibration_rate(const DcmParams *p, double boost) {
+    const double fixed = 1.0 / p->gyroCalibrationTau;
+    if (!p->gyroCalibrationBoost) return fixed;
+    return fmax(fixed, 0.25 * boost * fmin(p->kpRollPitch, p->kpYaw));
+}
+
+/* ------------------------------------------------------------------------------------------ */
 /* The step.                                                                                   */
 
 DcmStatus dcm_step(DcmState *state, const DcmParams *p, const DcmInputs *in, double h) {
@@ -734,11 +761,12 @@ DcmStatus dcm_step(DcmState *state, const DcmParams *p, const DcmInputs *in, dou
      * the yaw gain onto its -10 % clamp and the roll gain the wrong way; the magnetometer's part
      * alone, about the vertical spin axis, calibrates the yaw gain to 0.2 % (three_axis). */
     if (calibrating) {
+        const double rate = calibration_rate(p, boost);
         for (int i = 0; i < 3; ++i) {
             const double axis = omega_gyro[i] / spin_rate;
             const double feedback = state->accelScattered ? boost * p->kpYaw * e_yaw[i] : omega_P[i];
             const double gain_error = axis * feedback / spin_rate;
-            state->gyroGain[i] = clamp(state->gyroGain[i] + h / p->gyroCalibrationTau * gain_error,
+            state->gyroGain[i] = clamp(state->gyroGain[i] + h * rate * gain_error,
                                        1.0 - p->gyroGainLimit, 1.0 + p->gyroGainLimit);
         }
     }

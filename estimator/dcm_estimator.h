@@ -35,6 +35,7 @@ typedef struct {
     double gainBoostEnd;           /* rad/s, boost end/start above               */
     int gyroCalibration;           /* in-flight gyro gain calibration (Eq. 7)    */
     double gyroCalibrationTau;     /* s                                          */
+    int gyroCalibrationBoost;      /* calibrate faster at high rates, up to critical damping */
     double gyroCalibrationMinRate; /* rad/s                                      */
     double gyroGainLimit;          /* gains stay within 1 +/- limit              */
     int rotationUpdate;            /* DcmRotationUpdate                          */

@@ -114,7 +114,12 @@ _PARAMETERS = [
                     "Spin rate where the boost stops growing"),
     _switch("gyroCalibration", "Calibrate the gyro gains in flight (seed Equation 7); from the magnetometer's "
             "feedback alone while the accelerometer's down vectors scatter over a revolution"),
-    _real_parameter("gyroCalibrationTau", "s", 10.0, 1e-3, 1e6, "Time constant of the gain calibration"),
+    _real_parameter("gyroCalibrationTau", "s", 10.0, 1e-3, 1e6,
+                    "Time constant of the gain calibration (the longest: see gyroCalibrationBoost)"),
+    _switch("gyroCalibrationBoost",
+            "Raise the calibration rate with the gain boost, up to the rate at which the calibration and the "
+            "proportional loop it reads are critically damped (boost * min(kpRollPitch, kpYaw) / 4), never "
+            "below 1 / gyroCalibrationTau (fastrot's addition, not in the seed)"),
     _real_parameter("gyroCalibrationMinRate", "rad/s", 50.0 * DEG, 0.0, 100.0,
                     "Spin rate above which the gains are calibrated"),
     _real_parameter("gyroGainLimit", "1", 0.1, 0.0, 0.5,

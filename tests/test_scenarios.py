@@ -14,17 +14,11 @@ SCENARIOS = sorted((Path(__file__).resolve().parent.parent / "scenarios").glob("
 
 #: scenario name -> why its thresholds are not met (measured; see the issue notes)
 KNOWN_FAILURES: dict[str, str] = {
-    "rolling_dive": (
-        "measured (seed 11): every target but one is met (transient 16.6 deg, settled RMS 1.4 deg, dizziness "
-        "1.6 deg, roll gain 0.1 % in 16.8 s, level 2.9 s after the command, altitude loss 0.87 x the truth-flown "
-        "one); the settled max is 3.5 deg (target 3), at 10.25 s into the roll, with the roll gain still 0.44 % "
-        "off (calibration tau 5 s; 3.5 s would meet it, but that is tuning to the target)"
-    ),
     "three_axis": (
-        "measured (seed 15): the final gains pass (roll 0.01 %, pitch 0.40 %, yaw 0.10 %; bound 0.5 %), but two "
-        "per-phase targets of 0.1 % do not: the yaw gain after the spin is 0.23 % off, because at 44 deg angle of "
+        "measured (seed 15): the final gains pass (roll 0.03 %, pitch 0.34 %, yaw 0.07 %; bound 0.5 %), but two "
+        "per-phase targets of 0.1 % do not: the yaw gain after the spin is 0.26 % off, because at 44 deg angle of "
         "attack the compensated accelerometer is 38 m/s^2 off, its down vectors scatter and Eq. 7 hears only the "
-        "magnetometer; the pitch gain after the loops is 0.38 % off and wanders (-1.1 ... +0.4 % over the five "
+        "magnetometer; the pitch gain after the loops is 0.32 % off and wanders (-1.6 ... +0.3 % over the five "
         "rounds), because the loops turn at 60-70 deg/s with a x1.5 boost and lift-induced compensation errors "
         "(omega x (V,0,0) with V off body x)"
     ),

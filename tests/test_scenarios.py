@@ -38,12 +38,25 @@ def cases():
         yield pytest.param(path, id=path.stem, marks=marks)
 
 
-@pytest.mark.parametrize("path", list(cases()))
-def test_scenario_meets_its_thresholds(path, tmp_path):
-    scenario = load_scenario(path)
-    metrics = run_scenario(scenario, tmp_path / scenario.name, show_progress=False)
+def assert_meets_thresholds(metrics: dict) -> None:
     failed = [f"{v['metric']} = {v['value']!r} ({v['note']})" for v in metrics["thresholds"] if not v["passed"]]
     assert metrics["status"] == "completed", metrics["status_reason"]
     assert metrics["thresholds"], "a scenario without thresholds checks nothing"
     assert not failed, "; ".join(failed)
     assert metrics["passed"]
+
+
+@pytest.mark.parametrize("path", list(cases()))
+def test_scenario_meets_its_thresholds(path, tmp_path):
+    scenario = load_scenario(path)
+    assert_meets_thresholds(run_scenario(scenario, tmp_path / scenario.name, show_progress=False))
+
+
+# The flagship's targets are not a property of its seed: the same flight with other sensor-noise and
+# bias-walk draws must meet them too (measured: settled max 1.46-1.70 deg on seeds 1-8, against the
+# scenario's seed 11 at 1.78 deg; with Eq. 7's constant rate 4 of these 8 seeds failed).
+@pytest.mark.parametrize("seed", [1, 2, 3, 4, 5, 6, 7, 8])
+def test_flagship_meets_its_thresholds_on_other_seeds(seed, tmp_path):
+    scenario = load_scenario(Path(__file__).resolve().parent.parent / "scenarios" / "rolling_dive.toml", seed=seed)
+    assert scenario.seed == seed
+    assert_meets_thresholds(run_scenario(scenario, tmp_path / scenario.name, show_progress=False, report=False))

@@ -8,6 +8,8 @@ Measured in one run, best of R interleaved repeats (other work on the machine on
   * bare JSBSim: the same glider from the same initial state, `fdm.run()` at the same physics rate
     with the surface commands the co-simulation recorded, set at the same controller ticks —
     the floor the co-simulation is measured against (issue 4: target <= 1.5x);
+  * the plant alone: the same flight through JSBSimGlider.advance at the IMU rate (JSBSim plus the
+    truth reads the sensors need), the floor of any loop that runs the sensors in Python;
   * the real-time factor of each (issue 4: target >= 150x with JSBSim at 400 Hz, estimator 200 Hz);
   * the whole suite (`fastrot suite scenarios/`, one process per core) wall time (target <= 3 min).
 Report generation (plots) is outside the flight timings; it is part of the suite timing.
@@ -45,6 +47,21 @@ def fly_bare(scenario, series) -> float:
     return time.perf_counter() - start
 
 
+def fly_plant_only(scenario, series) -> float:
+    """Wall seconds of the glider wrapper alone (JSBSim and the truth reads at every IMU sample),
+    flying the recorded surface commands at the same controller ticks."""
+    plant = build_plant(scenario)
+    imu_per_tick = round(scenario.imu_rate_hz / scenario.controller_rate_hz)
+    imu_dt = 1.0 / scenario.imu_rate_hz
+    controls = list(zip(series["control_aileron"], series["control_elevator"], series["control_rudder"]))
+    start = time.perf_counter()
+    for k, (aileron, elevator, rudder) in enumerate(controls):
+        plant.advance(k * imu_dt)
+        if k % imu_per_tick == 0:
+            plant.set_controls(aileron, elevator, rudder)
+    return time.perf_counter() - start
+
+
 def fly_cosim(scenario, shadows: bool, telemetry: bool, folder: Path):
     sink = Telemetry([TlogSink(folder / "bench.tlog")]) if telemetry else None
     try:
@@ -69,7 +86,8 @@ def main() -> None:
         "co-simulation (shadows, no telemetry)": (True, False),
         "co-simulation (no shadows, no telemetry)": (False, False),
     }
-    best = {name: float("inf") for name in [*cases, "bare JSBSim, same commands"]}
+    plant_only = "plant only (JSBSimGlider.advance)"
+    best = {name: float("inf") for name in [*cases, plant_only, "bare JSBSim, same commands"]}
     sim_time = 0.0
     with tempfile.TemporaryDirectory() as folder:
         for _ in range(arguments.repeats):
@@ -80,6 +98,7 @@ def main() -> None:
                 if shadows and not telemetry:
                     recorded = result.series
             best["bare JSBSim, same commands"] = min(best["bare JSBSim, same commands"], fly_bare(scenario, recorded))
+            best[plant_only] = min(best[plant_only], fly_plant_only(scenario, recorded))
     bare = best["bare JSBSim, same commands"]
     print(f"{scenario.name}: {sim_time:.1f} s simulated, JSBSim {scenario.physics_rate_hz:g} Hz, "
           f"estimators {scenario.imu_rate_hz:g} Hz ({1 + len(scenario.shadows)} FMUs with shadows), "

@@ -20,7 +20,8 @@ KNOWN_FAILURES: dict[str, str] = {
         "attack the compensated accelerometer is 38 m/s^2 off, its down vectors scatter and Eq. 7 hears only the "
         "magnetometer; the pitch gain after the loops is 0.32 % off and wanders (-1.6 ... +0.3 % over the five "
         "rounds), because the loops turn at 60-70 deg/s with a x1.5 boost and lift-induced compensation errors "
-        "(omega x (V,0,0) with V off body x)"
+        "(omega x (V,0,0) with V off body x; with the true air velocity vector the residual is 0.2 m/s^2). "
+        "Even the final pitch gain passes by the luck of the draw: 0.33-0.69 % on seeds 0-4 (3 of 6 seeds over 0.5 %)"
     ),
 }
 

@@ -395,3 +395,29 @@ def test_xml_tables_are_the_ones_aero_tables_py_computes():
     tables = _load_aero_tables()
     xml = tables.XML_PATH.read_text()
     assert tables.render(xml) == xml, "run python aircraft/fastrot_glider/aero_tables.py"
+
+
+def test_specific_force_is_the_kinematics_of_the_air_velocity_in_a_pull_up_and_a_spin():
+    """f = dv/dt + omega x v - R^T g with v the body air velocity from (V, alpha, beta): still air, so
+    it is the velocity over the ground too. This ties the truth's rates, attitude, air data and
+    specific force together, and it is the limit of the estimator's centripetal model, which takes
+    v = (V, 0, 0): in the pull its error is tens of m/s^2, with (alpha, beta) it is gone."""
+    pull = fly(JSBSimGlider({"altitude_m": 1500.0, "airspeed_mps": 40.0, "flight_path_deg": -30.0,
+                             "pitch_deg": -30.0}),
+               [(0.0, 0.0, ROLLING_DIVE_ELEVATOR, 0.0), (1.0, 0.0, 0.3, 0.0)], until=3.0, sample_rate_hz=400.0)
+    spin = fly(JSBSimGlider(SPIN_START), [(0.0, 0.0, 1.0, 0.0), (1.0, 0.0, 1.0, 1.0)], until=8.0,
+               sample_rate_hz=400.0)
+    for flight, start, axis_model_error in ((pull, 1.0, 10.0), (spin, 4.0, 20.0)):  # measured 35, 58 m/s^2
+        time, rate, dcm = flight["time"], flight["rate"], flight["dcm"]
+        speed, alpha, beta = flight["airspeed"], flight["alpha"], flight["beta"]
+        velocity = speed[:, None] * np.column_stack(
+            (np.cos(alpha) * np.cos(beta), np.sin(beta), np.sin(alpha) * np.cos(beta)))
+        gravity_body = GRAVITY * dcm[:, 2, :]  # R^T (0, 0, g): g times R's bottom row
+        kinematic = np.gradient(velocity, time, axis=0) + np.cross(rate, velocity) - gravity_body
+        keep = (time > start) & (time < time[-1] - 0.01)  # central differences only
+        residual = np.linalg.norm(flight["specific_force"] - kinematic, axis=1)[keep]
+        assert residual.max() < 0.1  # measured 0.03 (pull), 0.006 m/s^2 (spin)
+        along_x = speed[:, None] * np.array([1.0, 0.0, 0.0])
+        model = (np.gradient(speed, time)[:, None] * np.array([1.0, 0.0, 0.0]) + np.cross(rate, along_x)
+                 - gravity_body)
+        assert np.linalg.norm(flight["specific_force"] - model, axis=1)[keep].max() > axis_model_error

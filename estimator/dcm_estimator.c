@@ -10,7 +10,9 @@
  *      magnetometer (or from its first sample, if it comes later);
  *   3. spin rate |Omega| of the gain-corrected gyro Omega = gyroGain o gyro (no feedback terms:
  *      feeding the feedback into the boost would be positive feedback);
- *   4. roll-pitch error e_rp = d_meas x d_est (accelerometer against the DCM's bottom row);
+ *   4. roll-pitch error e_rp = d_meas x d_est (accelerometer against the DCM's bottom row), or,
+ *      while the accelerometer's down vectors scatter, from the GPS velocity's change against the
+ *      accelerometer integrated in estimated earth axes (fastrot's addition, gpsAiding);
  *   5. heading error e_yaw from the magnetometer, recomputed at each new sample and held; the
  *      sample is levelled with the accelerometer's down averaged over the last revolution
  *      (fastrot's addition, magLevelFromAccel);
@@ -60,6 +62,11 @@
 /* Steps longer than this are refused: nothing an IMU produces, and it keeps every product of
  * rates and h far from overflow. */
 #define MAX_STEP 1000.0 /* s */
+/* The GPS reference replaces the accelerometer's only while it is fresh: formed within this long
+ * (a 4 Hz receiver forms one every 0.25 s). */
+#define GPS_REFERENCE_LIFETIME 1.0 /* s */
+/* Fixes further apart than gpsWindow plus this are not compared (a GPS outage in between). */
+#define GPS_MAX_EXTRA_SPAN 1.0 /* s */
 
 /* ------------------------------------------------------------------------------------------ */
 /* Small vector helpers on double[3].                                                          */
@@ -254,6 +261,12 @@ void dcm_default_params(DcmParams *params) {
     params->forwardAccelerationTau = 0.35;
     /* fastrot's addition (not in the seed or MatrixPilot): see level_with_measured_down. */
     params->magLevelFromAccel = 1;
+    /* fastrot's addition: see take_gps_fix. Acts only while GPS fixes arrive. The latency is an
+     * estimate for a u-blox receiver; set the receiver's own. Half a second over two 4 Hz fixes
+     * keeps 0.05 m/s of velocity noise to 0.14 m/s^2 (0.8 deg) of reference noise per fix. */
+    params->gpsAiding = 1;
+    params->gpsLatency = 0.1;
+    params->gpsWindow = 0.5;
 }
 
 static int is_switch(int value) { return value == 0 || value == 1; }
@@ -285,6 +298,9 @@ const char *dcm_invalid_parameter(const DcmParams *p) {
     if (!in_range(p->magDeclination, -2.0 * DCM_PI, 2.0 * DCM_PI)) return "magDeclination";
     if (!in_range(p->forwardAccelerationTau, 0.0, 1e3)) return "forwardAccelerationTau";
     if (!is_switch(p->magLevelFromAccel)) return "magLevelFromAccel";
+    if (!is_switch(p->gpsAiding)) return "gpsAiding";
+    if (!in_range(p->gpsLatency, 0.0, 1e3)) return "gpsLatency";
+    if (!in_range(p->gpsWindow, 0.0, 60.0)) return "gpsWindow";
     return NULL;
 }
 
@@ -294,6 +310,7 @@ const char *dcm_invalid_input(const DcmInputs *in) {
     if (!all_finite(in->accel, 3)) return "accel (not finite)";
     if (!all_finite(in->mag, 3)) return "mag (not finite)";
     if (!isfinite(in->airspeed)) return "airspeed (not finite)";
+    if (!all_finite(in->gpsVelocity, 3)) return "gpsVelocity (not finite)";
     for (int i = 0; i < 3; ++i) {
         if (fabs(in->gyro[i]) > MAX_GYRO_COMPONENT) return "gyro (beyond 100 rad/s)";
     }
@@ -373,7 +390,29 @@ static void history_push(DcmState *state) {
     memcpy(state->historyR[state->historyHead], state->R, sizeof state->R);
     memcpy(state->historyDownTotal[state->historyHead], state->downEarthTotal,
            sizeof state->downEarthTotal);
+    memcpy(state->historyForceTotal[state->historyHead], state->forceEarthTotal,
+           sizeof state->forceEarthTotal);
     if (state->historyCount < DCM_HISTORY_LENGTH) ++state->historyCount;
+}
+
+/* The stored entries either side of time `when` (<= now), older and newer, and how far `when`
+ * lies from the older one to the newer, in (0, 1]. Returns 0 if `when` is before the oldest entry;
+ * *newer is then the oldest one (-1 if nothing is stored). */
+static int history_bracket(const DcmState *state, double when, int *older, int *newer, double *fraction) {
+    *newer = state->historyCount > 0 ? state->historyHead : -1;
+    for (int age = 1; age < state->historyCount; ++age) {
+        const int candidate = (state->historyHead - age + DCM_HISTORY_LENGTH) % DCM_HISTORY_LENGTH;
+        const double t_older = state->historyTime[candidate];
+        if (t_older <= when) {
+            const double t_newer = state->historyTime[*newer];
+            /* equal times only if a step was too short to move the clock */
+            *fraction = t_newer > t_older ? (when - t_older) / (t_newer - t_older) : 0.0;
+            *older = candidate;
+            return 1;
+        }
+        *newer = candidate;
+    }
+    return 0;
 }
 
 /* The estimated attitude at time `when` (<= now): geodesic interpolation between the two stored
@@ -384,42 +423,29 @@ static void history_push(DcmState *state) {
  * gyro reports, R_oldest exp(-[Omega (t_oldest - when) x]). */
 static void attitude_at(DcmState *state, double when, const double omega_gyro[3],
                         double R_at[3][3]) {
-    if (state->historyCount == 0) {
-        double back[3] = {omega_gyro[0], omega_gyro[1], omega_gyro[2]}, U[3][3];
-        scale3(back, -(state->time - when));
-        rotation_exp(back, U);
-        matmul3(state->R, U, R_at);
+    int older, newer;
+    double fraction;
+    if (history_bracket(state, when, &older, &newer, &fraction)) {
+        double (*R_old)[3] = state->historyR[older];
+        double (*R_new)[3] = state->historyR[newer];
+        double relative[3][3], theta[3], U[3][3];
+        for (int i = 0; i < 3; ++i) {
+            for (int j = 0; j < 3; ++j) {
+                relative[i][j] = R_old[0][i] * R_new[0][j] + R_old[1][i] * R_new[1][j] +
+                                 R_old[2][i] * R_new[2][j];
+            }
+        }
+        rotation_log(relative, theta);
+        scale3(theta, fraction);
+        rotation_exp(theta, U);
+        matmul3(R_old, U, R_at);
         return;
     }
-    int newer = state->historyHead;
-    for (int age = 1; age < state->historyCount; ++age) {
-        const int older = (state->historyHead - age + DCM_HISTORY_LENGTH) % DCM_HISTORY_LENGTH;
-        const double t_older = state->historyTime[older];
-        if (t_older <= when) {
-            const double t_newer = state->historyTime[newer];
-            /* equal times only if a step was too short to move the clock */
-            const double fraction = t_newer > t_older ? (when - t_older) / (t_newer - t_older) : 0.0;
-            double (*R_old)[3] = state->historyR[older];
-            double (*R_new)[3] = state->historyR[newer];
-            double relative[3][3], theta[3], U[3][3];
-            for (int i = 0; i < 3; ++i) {
-                for (int j = 0; j < 3; ++j) {
-                    relative[i][j] = R_old[0][i] * R_new[0][j] + R_old[1][i] * R_new[1][j] +
-                                     R_old[2][i] * R_new[2][j];
-                }
-            }
-            rotation_log(relative, theta);
-            scale3(theta, fraction);
-            rotation_exp(theta, U);
-            matmul3(R_old, U, R_at);
-            return;
-        }
-        newer = older;
-    }
     double back[3] = {omega_gyro[0], omega_gyro[1], omega_gyro[2]}, U[3][3];
-    scale3(back, -(state->historyTime[newer] - when));
+    const double t_from = newer < 0 ? state->time : state->historyTime[newer];
+    scale3(back, -(t_from - when));
     rotation_exp(back, U);
-    matmul3(state->historyR[newer], U, R_at);
+    matmul3(newer < 0 ? state->R : state->historyR[newer], U, R_at);
 }
 
 /* ------------------------------------------------------------------------------------------ */
@@ -573,6 +599,75 @@ static double revolution_down(const DcmState *state, double spin_rate, double do
 }
 
 /* ------------------------------------------------------------------------------------------ */
+/* GPS reference for roll and pitch (fastrot's addition, gpsAiding).                           */
+
+/* forceEarthTotal at time `when`, interpolated between the stored entries around it. Returns 0 if
+ * `when` is older than the history. */
+static int force_total_at(const DcmState *state, double when, double total[3]) {
+    int older, newer;
+    double fraction;
+    if (!history_bracket(state, when, &older, &newer, &fraction)) return 0;
+    for (int i = 0; i < 3; ++i) {
+        total[i] = state->historyForceTotal[older][i] +
+                   fraction * (state->historyForceTotal[newer][i] - state->historyForceTotal[older][i]);
+    }
+    return 1;
+}
+
+/* A new GPS fix. The accelerometer reads the specific force f = dv/dt - g. MatrixPilot removes the
+ * flight's own acceleration in body axes with the velocity taken along body x (measured_down); at
+ * an angle of attack that is wrong by Omega x (the velocity's part off body x) and by that part's
+ * rate of change: 35 m/s^2 at the start of a pull-up, 58 m/s^2 in a spin at 22 deg
+ * (tests/test_glider.py). In earth axes no velocity direction is needed. Between two fixes
+ * measured at t0 and t1, T = t1 - t0 apart,
+ *     the estimate's mean specific force   m = (1/T) integral of R accel dt   (forceEarthTotal),
+ *     the GPS's                            r = (v1 - v0) / T - g,   g = (0, 0, 9.80665) NED,
+ * and m = E r for E the estimate's attitude error. e = m x r / (|m| |r|) is its sine form, the
+ * earth-axes counterpart of Eq. 1's d_meas x d_est (in unaccelerated flight it is that term seen
+ * in earth axes); its vertical part, a heading error seen only while the plane accelerates
+ * sideways, is dropped, so that the heading stays the magnetometer's. e is held until the next
+ * fix. It replaces the accelerometer's e_rp only while that one is known to be far off: while
+ * the accelerometer's down vectors scatter over a revolution (revolution_down), and e is fresh.
+ * Elsewhere the accelerometer is better: at 560 deg/s of roll, where (V, 0, 0) holds, the GPS
+ * reference, 0.4 s old on average and held for a quarter second, raised the rolling dive's peak
+ * error from 15.9 to 26.5 deg. Each fix is taken at its
+ * measurement instant, gpsLatency before it is handed over, and compared with the newest fix at
+ * least gpsWindow older (velocity noise enters r divided by T). ArduPilot's DCM compares the same
+ * two quantities. */
+static void take_gps_fix(DcmState *state, const DcmParams *p, const DcmInputs *in) {
+    const double when = state->time - p->gpsLatency;
+    double total[3];
+    if (!force_total_at(state, when, total)) return;
+    for (int age = 0; age < state->gpsFixCount; ++age) {
+        const int k = (state->gpsFixHead - age + DCM_GPS_FIXES) % DCM_GPS_FIXES;
+        const double span = when - state->gpsFixTime[k];
+        if (span < p->gpsWindow || !(span > 0.0)) continue;
+        if (span <= p->gpsWindow + GPS_MAX_EXTRA_SPAN) {
+            double m[3], r[3];
+            for (int i = 0; i < 3; ++i) {
+                m[i] = (total[i] - state->gpsFixForceTotal[k][i]) / span;
+                r[i] = (in->gpsVelocity[i] - state->gpsFixVelocity[k][i]) / span;
+            }
+            r[2] -= STANDARD_GRAVITY;
+            const double norms = norm3(m) * norm3(r);
+            if (norm3(m) > FREE_FALL_ACCEL && norm3(r) > FREE_FALL_ACCEL) {
+                cross3(m, r, state->gpsErrorEarth);
+                scale3(state->gpsErrorEarth, 1.0 / norms);
+                state->gpsErrorEarth[2] = 0.0;
+                state->gpsErrorTime = state->time;
+                state->haveGpsError = 1;
+            }
+        }
+        break;
+    }
+    state->gpsFixHead = (state->gpsFixHead + 1) % DCM_GPS_FIXES;
+    state->gpsFixTime[state->gpsFixHead] = when;
+    memcpy(state->gpsFixVelocity[state->gpsFixHead], in->gpsVelocity, sizeof in->gpsVelocity);
+    memcpy(state->gpsFixForceTotal[state->gpsFixHead], total, sizeof total);
+    if (state->gpsFixCount < DCM_GPS_FIXES) ++state->gpsFixCount;
+}
+
+/* ------------------------------------------------------------------------------------------ */
 /* Initialisation.                                                                             */
 
 /* Turn the estimate about the earth vertical so that the magnetometer sample points to magnetic
@@ -587,6 +682,7 @@ static int set_heading(DcmState *state, const DcmParams *p, const DcmInputs *in,
     rotate_about_vertical(state->R, p->magDeclination - atan2(east, north));
     state->headingInitialised = 1;
     state->historyCount = 0;
+    state->gpsFixCount = 0; /* their force integrals were taken in the old heading */
     return 1;
 }
 
@@ -683,6 +779,8 @@ DcmStatus dcm_step(DcmState *state, const DcmParams *p, const DcmInputs *in, dou
     const int new_mag_sample = !state->haveMagCount || in->magCount != state->lastMagCount;
     state->lastMagCount = in->magCount;
     state->haveMagCount = 1;
+    const int new_gps_fix = in->gpsCount != state->lastGpsCount;
+    state->lastGpsCount = in->gpsCount;
     if (!state->initialised) {
         /* Until an accelerometer sample gives "down" there is nothing to integrate from: the
          * estimate stays at the identity. */
@@ -710,8 +808,19 @@ DcmStatus dcm_step(DcmState *state, const DcmParams *p, const DcmInputs *in, dou
     double e_rp[3] = {0.0, 0.0, 0.0};
     double down_measured[3];
     track_forward_acceleration(state, p, in, h);
+    if (new_gps_fix) take_gps_fix(state, p, in);
+    /* the GPS reference stands in for a scattered accelerometer (take_gps_fix) */
+    const int gps_reference = p->gpsAiding && state->haveGpsError && state->accelScattered &&
+                              state->time - state->gpsErrorTime <= GPS_REFERENCE_LIFETIME;
+    if (gps_reference) {
+        /* R^T e: the held earth-axes error in body axes */
+        for (int i = 0; i < 3; ++i) {
+            e_rp[i] = state->R[0][i] * state->gpsErrorEarth[0] + state->R[1][i] * state->gpsErrorEarth[1] +
+                      state->R[2][i] * state->gpsErrorEarth[2];
+        }
+    }
     if (measured_down(state, in, omega_gyro, down_measured)) {
-        cross3(down_measured, state->R[2], e_rp);
+        if (!gps_reference) cross3(down_measured, state->R[2], e_rp);
         double down_earth[3];
         times(state->R, down_measured, down_earth);
         for (int i = 0; i < 3; ++i) state->downEarthTotal[i] += down_earth[i];
@@ -759,17 +868,25 @@ DcmStatus dcm_step(DcmState *state, const DcmParams *p, const DcmInputs *in, dou
      * scatter over a revolution (revolution_down, judged at each magnetometer sample) only the
      * magnetometer's part of P is used. In a spin at 45 deg angle of attack the whole of P drove
      * the yaw gain onto its -10 % clamp and the roll gain the wrong way; the magnetometer's part
-     * alone, about the vertical spin axis, calibrates the yaw gain to 0.2 % (three_axis). */
+     * alone, about the vertical spin axis, calibrates the yaw gain to 0.2 % (three_axis). With the
+     * GPS reference in use, P is the whole of it again. */
     if (calibrating) {
         const double rate = calibration_rate(p, boost);
         for (int i = 0; i < 3; ++i) {
             const double axis = omega_gyro[i] / spin_rate;
-            const double feedback = state->accelScattered ? boost * p->kpYaw * e_yaw[i] : omega_P[i];
+            const double feedback = state->accelScattered && !gps_reference ? boost * p->kpYaw * e_yaw[i]
+                                                                             : omega_P[i];
             const double gain_error = axis * feedback / spin_rate;
             state->gyroGain[i] = clamp(state->gyroGain[i] + h * rate * gain_error,
                                        1.0 - p->gyroGainLimit, 1.0 + p->gyroGainLimit);
         }
     }
+
+    /* The GPS reference's integral of R accel over the step (take_gps_fix), with the attitude at
+     * the sample. */
+    double force_earth[3];
+    times(state->R, in->accel, force_earth);
+    for (int i = 0; i < 3; ++i) state->forceEarthTotal[i] += h * force_earth[i];
 
     /* Rotation update R <- R U(theta). */
     double U[3][3];

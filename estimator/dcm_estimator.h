@@ -44,6 +44,9 @@ typedef struct {
     double magDeclination;         /* rad, east positive                         */
     double forwardAccelerationTau; /* s, forward-acceleration observer (0: no forward-acceleration compensation) */
     int magLevelFromAccel;         /* level magnetometer samples with the accelerometer's down */
+    int gpsAiding;                 /* roll-pitch reference from GPS velocity changes, while fixes come */
+    double gpsLatency;             /* s, age of a GPS fix when it is handed over               */
+    double gpsWindow;              /* s, shortest span of fixes one reference is taken over    */
 } DcmParams;
 
 /* One IMU sample. */
@@ -53,6 +56,8 @@ typedef struct {
     double mag[3];      /* any unit, body axes; only the direction is used   */
     int32_t magCount;   /* magnetometer sample counter; a change = new sample */
     double airspeed;    /* m/s, for centripetal compensation (0 = none)      */
+    double gpsVelocity[3]; /* m/s, NED, of the latest GPS fix                */
+    int32_t gpsCount;   /* GPS fixes delivered so far (0: none); a change = new fix */
 } DcmInputs;
 
 /* What the estimator reports after each step. */
@@ -84,6 +89,8 @@ typedef enum {
 /* Attitude history for magnetometer latency compensation: a ring of past attitudes. Large enough
  * for a 1 s latency at 1 kHz. */
 #define DCM_HISTORY_LENGTH 1024
+/* GPS fixes remembered for the reference's window (16: 4 s at 4 Hz). */
+#define DCM_GPS_FIXES 16
 
 /* The whole estimator state: plain data without pointers, so copying the struct (memcpy) is a
  * complete snapshot (FMU state get/set and serialisation rely on that). Treat it as opaque. */
@@ -110,6 +117,18 @@ typedef struct {
     double historyDownTotal[DCM_HISTORY_LENGTH][3]; /* downEarthTotal as each entry was stored    */
     int accelScattered;       /* 1 if the down vectors scattered over the last revolution, as
                                  judged at the last magnetometer sample                           */
+    double forceEarthTotal[3]; /* m/s, running integral of R accel: the estimate's velocity change
+                                  less gravity's                                                  */
+    double historyForceTotal[DCM_HISTORY_LENGTH][3]; /* forceEarthTotal as each entry was stored  */
+    int32_t lastGpsCount;
+    double gpsFixTime[DCM_GPS_FIXES];        /* s, when each remembered fix was measured       */
+    double gpsFixVelocity[DCM_GPS_FIXES][3]; /* m/s, NED                                      */
+    double gpsFixForceTotal[DCM_GPS_FIXES][3]; /* forceEarthTotal at that instant              */
+    int gpsFixHead;           /* index of the newest remembered fix */
+    int gpsFixCount;          /* number of remembered fixes         */
+    double gpsErrorEarth[3];  /* held roll-pitch error from the GPS, earth axes (z = 0)           */
+    double gpsErrorTime;      /* s, when it was formed                                            */
+    int haveGpsError;
     int historyHead;          /* index of the newest entry  */
     int historyCount;         /* number of valid entries    */
     DcmOutputs out;           /* outputs of the last step   */

@@ -37,7 +37,8 @@ import numpy as np
 from fastrot.plant import TRUTH_LAYOUT, Plant, PlantStatus
 from fastrot.scenario import Phase, Scenario, ScenarioError
 
-SENSOR_LAYOUT = (("gyro", 0, (3,)), ("accel", 3, (3,)), ("mag", 6, (3,)), ("airspeed", 9, ()))
+SENSOR_LAYOUT = (("gyro", 0, (3,)), ("accel", 3, (3,)), ("mag", 6, (3,)), ("airspeed", 9, ()),
+                 ("gps_velocity", 10, (3,)))
 CONTROL_LAYOUT = (("aileron", 0, ()), ("elevator", 1, ()), ("rudder", 2, ()))
 
 
@@ -78,15 +79,17 @@ class Recorder:
         self.time = np.zeros(rows)
         self.phase_index = np.zeros(rows, dtype=np.int16)
         self.mag_count = np.zeros(rows, dtype=np.int64)
+        self.gps_count = np.zeros(rows, dtype=np.int64)
 
     def add(self, prefix: str, layout: tuple, source: np.ndarray) -> None:
         self._channels.append((prefix, layout, source, np.zeros((self.rows, source.size), dtype=source.dtype)))
 
-    def record(self, time_s: float, phase_index: int, mag_count: int) -> None:
+    def record(self, time_s: float, phase_index: int, mag_count: int, gps_count: int) -> None:
         row = self.count
         self.time[row] = time_s
         self.phase_index[row] = phase_index
         self.mag_count[row] = mag_count
+        self.gps_count[row] = gps_count
         for _, _, source, table in self._channels:
             table[row] = source
         self.count = row + 1
@@ -94,7 +97,7 @@ class Recorder:
     def series(self) -> dict[str, np.ndarray]:
         rows = self.count
         out = {"time": self.time[:rows].copy(), "phase_index": self.phase_index[:rows].copy(),
-               "sensor_mag_count": self.mag_count[:rows].copy()}
+               "sensor_mag_count": self.mag_count[:rows].copy(), "sensor_gps_count": self.gps_count[:rows].copy()}
         for prefix, layout, _, table in self._channels:
             for name, start, shape in layout:
                 size = int(np.prod(shape)) if shape else 1
@@ -251,10 +254,10 @@ def simulate(
                 if recoveries and recoveries[-1][1] is None and controller.recovered_time is not None:
                     recoveries[-1][1] = controller.recovered_time
                 plant.set_controls(controls[0], controls[1], controls[2])
-            recorder.record(t, clock.index, sample.mag_count)
+            recorder.record(t, clock.index, sample.mag_count, sample.gps_count)
             if telemetry is not None:
                 telemetry.update(t, truth, sample, estimator, shadows, controls, clock.phase.name)
-            bank.step_buffer(sample_pointer, sample.mag_count, imu_dt)
+            bank.step_buffer(sample_pointer, sample.mag_count, imu_dt, sample.gps_count)
             if progress is not None and k % 2000 == 0:
                 progress(k / max_steps)
     except KeyboardInterrupt as interrupt:  # Ctrl-C, or the CLI's SIGTERM handler

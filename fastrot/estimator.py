@@ -34,10 +34,13 @@ from fastrot import fmu as fmu_build
 # Status codes shared by FMI 2 and FMI 3.
 OK, WARNING, DISCARD, ERROR, FATAL = 0, 1, 2, 3, 4
 
-# Input order of one sample row: the run() batch layout (N, 10).
+# Input order of one sample row: the run() batch layout (N, 13).
 SAMPLE_INPUTS = ("gyro[1]", "gyro[2]", "gyro[3]", "accel[1]", "accel[2]", "accel[3]",
-                 "mag[1]", "mag[2]", "mag[3]", "airspeed")
-MAG_COUNT_INPUT = "magCount"
+                 "mag[1]", "mag[2]", "mag[3]", "airspeed", "gpsVelocity[1]", "gpsVelocity[2]", "gpsVelocity[3]")
+# Samples without a GPS (no fix ever delivered) may leave its velocity columns out.
+SAMPLE_INPUTS_WITHOUT_GPS = SAMPLE_INPUTS[:10]
+# The sample counters: a magnetometer sample or GPS fix is new when its counter changes.
+COUNTER_INPUTS = ("magCount", "gpsCount")
 
 
 class EstimatorError(RuntimeError):
@@ -214,9 +217,9 @@ class Estimator:
         self._input_vrs = self._vr_array(SAMPLE_INPUTS)
         self._inputs = np.zeros(len(SAMPLE_INPUTS))
         self._inputs_pointer = ctypes.c_void_p(self._inputs.ctypes.data)
-        self._mag_count_vr = self._vr_array([MAG_COUNT_INPUT])
-        self._mag_count_value = (ctypes.c_int32 * 1)()
-        self._last_mag_count = None
+        self._counter_vrs = self._vr_array(COUNTER_INPUTS)
+        self._counter_values = (ctypes.c_int32 * len(COUNTER_INPUTS))()
+        self._last_counts = None  # (magCount, gpsCount) last set, None: set them at the next step
         # FMI 3 DoStep's four output flags, allocated once.
         self._step_flags = [ctypes.c_bool(), ctypes.c_bool(), ctypes.c_bool()]
         self._last_successful_time = ctypes.c_double()
@@ -261,7 +264,7 @@ class Estimator:
         self.slave.enterInitializationMode()
         self.slave.exitInitializationMode()
         self.time = 0.0
-        self._last_mag_count = None
+        self._last_counts = None
         self._read_outputs()
 
     def set_parameters(self, parameters: dict):
@@ -279,7 +282,8 @@ class Estimator:
         set_real, set_integer, do_step = f["SetReal"], f["SetInteger"], f["DoStep"]
         get_real, get_boolean, get_integer = f["GetReal"], f["GetBoolean"], f["GetInteger"]
         input_vrs, n_inputs = self._input_vrs, ctypes.c_size_t(len(self._input_vrs))
-        mag_vr, mag_value, one = self._mag_count_vr, self._mag_count_value, ctypes.c_size_t(1)
+        counter_vrs, counter_values = self._counter_vrs, self._counter_values
+        n_counters = ctypes.c_size_t(len(COUNTER_INPUTS))
         real_vrs, n_reals = self._output_real_vrs, ctypes.c_size_t(len(self._output_real_vrs))
         outputs_pointer = ctypes.c_void_p(outputs.ctypes.data)
         boolean_vrs, n_booleans, booleans = (self._output_boolean_vrs, ctypes.c_size_t(len(self._boolean_values)),
@@ -305,18 +309,18 @@ class Estimator:
             for index, source, position in flag_slots:
                 outputs[index] = source[position]
 
-        def advance(inputs_pointer, mag_count, h):
+        def advance(inputs_pointer, counts, h):
             if fmi2:
                 set_real(component, input_vrs, n_inputs, inputs_pointer)
             else:
                 set_real(component, input_vrs, n_inputs, inputs_pointer, n_inputs)
-            if mag_count != self._last_mag_count:
-                mag_value[0] = mag_count
+            if counts != self._last_counts:
+                counter_values[0], counter_values[1] = counts
                 if fmi2:
-                    set_integer(component, mag_vr, one, mag_value)
+                    set_integer(component, counter_vrs, n_counters, counter_values)
                 else:
-                    set_integer(component, mag_vr, one, mag_value, one)
-                self._last_mag_count = mag_count
+                    set_integer(component, counter_vrs, n_counters, counter_values, n_counters)
+                self._last_counts = counts
             h_argument = step_size.get(h)
             if h_argument is None:
                 h_argument = step_size[h] = ctypes.c_double(h)
@@ -333,40 +337,51 @@ class Estimator:
 
         return advance, read_outputs
 
-    def step(self, gyro, accel, mag, mag_count, airspeed, h) -> int:
+    def step(self, gyro, accel, mag, mag_count, airspeed, h, gps_velocity=(0.0, 0.0, 0.0), gps_count=0) -> int:
         """Consume one IMU sample (gyro rad/s, accel m/s^2, mag any unit, magnetometer sample
-        counter, airspeed m/s) and advance by h seconds. Returns the FMI status: 0 OK, 1 a
-        rejected sample (the estimate held; see `messages`). A refused step raises EstimatorError."""
+        counter, airspeed m/s; GPS velocity NED m/s and fix counter, 0 without a GPS) and advance
+        by h seconds. Returns the FMI status: 0 OK, 1 a rejected sample (the estimate held; see
+        `messages`). A refused step raises EstimatorError."""
         inputs = self._inputs
         inputs[0:3] = gyro
         inputs[3:6] = accel
         inputs[6:9] = mag
         inputs[9] = airspeed
-        return self._advance(self._inputs_pointer, int(mag_count), h)
+        inputs[10:13] = gps_velocity
+        return self._advance(self._inputs_pointer, (int(mag_count), int(gps_count)), h)
 
-    def step_buffer(self, values_pointer: ctypes.c_void_p, mag_count: int, h: float) -> int:
+    def step_buffer(self, values_pointer: ctypes.c_void_p, mag_count: int, h: float, gps_count: int = 0) -> int:
         """`step` for a caller that keeps the sample in one contiguous float64 buffer of the
-        SAMPLE_INPUTS order (gyro, accel, mag, airspeed): pass ctypes.c_void_p(buffer.ctypes.data),
-        made once. Saves the four copies of `step`; the co-simulation loop steps every estimator
-        with the sensor model's buffer this way."""
-        return self._advance(values_pointer, mag_count, h)
+        SAMPLE_INPUTS order (gyro, accel, mag, airspeed, gpsVelocity): pass
+        ctypes.c_void_p(buffer.ctypes.data), made once. Saves the copies of `step`; the
+        co-simulation loop steps every estimator with the sensor model's buffer this way."""
+        return self._advance(values_pointer, (mag_count, gps_count), h)
 
-    def run(self, samples, mag_count, h) -> dict[str, np.ndarray]:
-        """Feed N samples (rows gyro[3], accel[3], mag[3], airspeed) with their magnetometer
-        counters (N,) and step size h (a number or (N,)); returns every output per step
-        (keys as `output_layout`, shapes (N, ...)) and the FMI `status` of each step."""
-        samples = np.ascontiguousarray(samples, dtype=np.float64)
+    def run(self, samples, mag_count, h, gps_count=0) -> dict[str, np.ndarray]:
+        """Feed N samples (rows gyro[3], accel[3], mag[3], airspeed, and gpsVelocity[3] unless
+        there is no GPS) with their magnetometer counters (N,), GPS fix counters (N,) and step size
+        h (a number or (N,)); returns every output per step (keys as `output_layout`, shapes
+        (N, ...)) and the FMI `status` of each step."""
+        samples = np.asarray(samples, dtype=np.float64)
+        if samples.ndim == 2 and samples.shape[1] == len(SAMPLE_INPUTS_WITHOUT_GPS):
+            samples = np.hstack((samples, np.zeros((samples.shape[0], 3))))
+        samples = np.ascontiguousarray(samples)
         if samples.ndim != 2 or samples.shape[1] != len(SAMPLE_INPUTS):
-            raise ValueError(f"samples must have shape (N, {len(SAMPLE_INPUTS)}), got {samples.shape}")
+            raise ValueError(f"samples must have shape (N, {len(SAMPLE_INPUTS)}) or "
+                             f"(N, {len(SAMPLE_INPUTS_WITHOUT_GPS)}) without a GPS, got {samples.shape}")
         count = samples.shape[0]
-        mag_count = np.broadcast_to(np.asarray(mag_count), (count,))
+        counters = {}
+        for name, values in (("mag_count", mag_count), ("gps_count", gps_count)):
+            values = np.broadcast_to(np.asarray(values), (count,))
+            if not np.issubdtype(values.dtype, np.integer):
+                raise ValueError(f"{name} must be integers, got {values.dtype}")
+            counters[name] = values.tolist()
         steps = np.broadcast_to(np.asarray(h, dtype=np.float64), (count,))
-        if not np.issubdtype(mag_count.dtype, np.integer):
-            raise ValueError(f"mag_count must be integers, got {mag_count.dtype}")
         recorded = np.empty((count, self.outputs.size))
         status = np.empty(count, dtype=np.int8)
         base, stride = samples.ctypes.data, samples.strides[0]
-        counts, step_sizes = mag_count.tolist(), steps.tolist()
+        counts = list(zip(counters["mag_count"], counters["gps_count"]))
+        step_sizes = steps.tolist()
         advance = self._advance
         for i in range(count):
             status[i] = advance(ctypes.c_void_p(base + i * stride), counts[i], step_sizes[i])
@@ -399,7 +414,7 @@ class Estimator:
             self.slave.freeFMUstate(state) if fmi2 else self.slave.freeFMUState(state)
         self.time = self.slave.getReal([self._variables["time"].valueReference])[0] if fmi2 else \
             self.slave.getFloat64([self._variables["time"].valueReference])[0]
-        self._last_mag_count = None
+        self._last_counts = None
         self._read_outputs()
 
     def reset(self) -> None:
@@ -451,7 +466,7 @@ class _Fmi2Bank(ctypes.Structure):
     _fields_ = [(name, ctypes.c_void_p) for name in
                 ("setReal", "setInteger", "doStep", "getReal", "getBoolean", "getInteger")] + [
         ("inputs", ctypes.POINTER(ctypes.c_uint)), ("inputCount", ctypes.c_size_t),
-        ("magCount", ctypes.c_uint),
+        ("counters", ctypes.c_uint * len(COUNTER_INPUTS)),
         ("reals", ctypes.POINTER(ctypes.c_uint)), ("realCount", ctypes.c_size_t),
         ("booleans", ctypes.POINTER(ctypes.c_uint)), ("booleanCount", ctypes.c_size_t),
         ("integers", ctypes.POINTER(ctypes.c_uint)), ("integerCount", ctypes.c_size_t),
@@ -492,7 +507,7 @@ class EstimatorBank:
         self._bank = _Fmi2Bank(
             *(ctypes.cast(functions[name], ctypes.c_void_p) for name in
               ("SetReal", "SetInteger", "DoStep", "GetReal", "GetBoolean", "GetInteger")),
-            first._input_vrs, len(first._input_vrs), first._mag_count_vr[0],
+            first._input_vrs, len(first._input_vrs), first._counter_vrs,
             first._output_real_vrs, first._real_count,
             first._output_boolean_vrs, first._boolean_count,
             first._output_integer_vrs, len(first._integer_values),
@@ -501,23 +516,28 @@ class EstimatorBank:
         self._count = ctypes.c_size_t(count)
         self._components = (ctypes.c_void_p * count)(*(e._component.value for e in self.estimators))
         self._times = (ctypes.c_double * count)(*(e.time for e in self.estimators))
-        self._have_mag_counts = (ctypes.c_int * count)(*(e._last_mag_count is not None for e in self.estimators))
-        self._last_mag_counts = (ctypes.c_int32 * count)(*(e._last_mag_count or 0 for e in self.estimators))
+        self._have_counts = (ctypes.c_int * count)(*(e._last_counts is not None for e in self.estimators))
+        self._last_counts = ((ctypes.c_int32 * len(COUNTER_INPUTS)) * count)(
+            *((e._last_counts or (0,) * len(COUNTER_INPUTS)) for e in self.estimators))
+        self._counts = (ctypes.c_int32 * len(COUNTER_INPUTS))()
         self._outputs = (ctypes.c_void_p * count)(*(e.outputs.ctypes.data for e in self.estimators))
         self._statuses = (ctypes.c_int * count)()
         self._step = _bank_library().fastrot_bank_step
         self._bank_pointer = ctypes.byref(self._bank)
         self._h = {}
 
-    def step_buffer(self, values_pointer: ctypes.c_void_p, mag_count: int, h: float) -> None:
-        """Every estimator's `step_buffer(values_pointer, mag_count, h)`, in order, in one call.
-        A refused step raises EstimatorError naming the instance; the ones after it stay unstepped."""
+    def step_buffer(self, values_pointer: ctypes.c_void_p, mag_count: int, h: float, gps_count: int = 0) -> None:
+        """Every estimator's `step_buffer(values_pointer, mag_count, h, gps_count)`, in order, in one
+        call. A refused step raises EstimatorError naming the instance; the ones after it stay
+        unstepped."""
         h_argument = self._h.get(h)
         if h_argument is None:
             h_argument = self._h[h] = ctypes.c_double(h)
+        counts = self._counts
+        counts[0], counts[1] = mag_count, gps_count
         failed = self._step(self._bank_pointer, self._count, self._components, self._times,
-                            self._have_mag_counts, self._last_mag_counts, self._outputs, values_pointer,
-                            ctypes.c_int32(mag_count), h_argument, self._statuses)
+                            self._have_counts, self._last_counts, self._outputs, values_pointer,
+                            counts, h_argument, self._statuses)
         if failed >= 0:
             estimator = self.estimators[failed]
             raise EstimatorError(estimator._failure(
@@ -527,9 +547,9 @@ class EstimatorBank:
             raise EstimatorError("EstimatorBank: more Boolean or Integer outputs than fmi2_bank.c holds")
 
     def close(self) -> None:
-        """Hand each estimator its time and magnetometer counter back."""
+        """Hand each estimator its time and sample counters back."""
         for index, estimator in enumerate(self.estimators):
             estimator.time = self._times[index]
-            if self._have_mag_counts[index]:
-                estimator._last_mag_count = self._last_mag_counts[index]
+            if self._have_counts[index]:
+                estimator._last_counts = tuple(self._last_counts[index])
 

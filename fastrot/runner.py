@@ -28,7 +28,9 @@ SENSOR_CSV_COLUMNS = (
     + [f"gyro[{i}]" for i in (1, 2, 3)]
     + [f"accel[{i}]" for i in (1, 2, 3)]
     + [f"mag[{i}]" for i in (1, 2, 3)]
-    + ["airspeed", "magCount"]
+    + ["airspeed"]
+    + [f"gpsVelocity[{i}]" for i in (1, 2, 3)]
+    + ["magCount", "gpsCount"]
 )
 
 
@@ -46,10 +48,12 @@ def write_sensor_csv(path: Path, series: dict) -> None:
             series["sensor_accel"],
             series["sensor_mag"],
             series["sensor_airspeed"],
+            series["sensor_gps_velocity"],
             series["sensor_mag_count"],
+            series["sensor_gps_count"],
         )
     ) if rows else np.zeros((0, len(SENSOR_CSV_COLUMNS)))
-    formats = ["%.6f"] + ["%.17g"] * 10 + ["%d"]
+    formats = ["%.6f"] + ["%.17g"] * 13 + ["%d", "%d"]
     np.savetxt(path, table, delimiter=",", header=",".join(SENSOR_CSV_COLUMNS), comments="", fmt=formats)
 
 

@@ -1,4 +1,4 @@
-"""From the plant's truth to what the autopilot's chips report: gyro, accelerometer, magnetometer, airspeed.
+"""From the plant's truth to what the autopilot's chips report: gyro, accelerometer, magnetometer, airspeed, GPS.
 
 Deterministic from a seed: the chip's fixed errors (drawn where the configuration leaves them out)
 and every noise stream come from `numpy.random.Generator`s spawned from one `SeedSequence(seed)`,
@@ -10,6 +10,7 @@ Measurement models (body = the board's FRD axes, conventions in shared/CONVENTIO
     accel  = q(sat(M_a f_imu + b_a − o_a + w_a(t) + n_a)),   f_imu = f + ω̇ × r + ω × (ω × r)
     mag    = q(sat(S Rᵀ(t − latency) m_ned + h + n_m))        delivered at mag_rate_hz, held between
     airspeed = V + n_V, or 0 below airspeed_threshold_mps
+    gps    = v_ned(t − gps_latency) + n_v                     delivered at gps_rate_hz (0: no GPS), held
 
 M = I + diag(scale) + cross-axis terms; b the chip's offset at power up; o the offset the power-up
 calibration subtracts; w a bias random walk since power up; n white noise of the configured
@@ -31,7 +32,8 @@ tilt "level" while the gyros see the true rotation: the seed's misalignment, the
 **Magnetometer latency** is exact: a sample delivered at (IMU-step) time t carries the field at
 t − latency, with the attitude interpolated (on the rotation group) between the truth attitudes of
 the steps either side. The first delivery is at the first sample; times before the first truth
-take its attitude. `mag_count` counts deliveries.
+take its attitude. `mag_count` counts deliveries. The GPS velocity is delayed the same way
+(interpolated linearly), and `gps_count` counts its fixes (0 without a GPS).
 
 Default error figures (keys left out) come from the parts on MatrixPilot's boards:
 - InvenSense MPU-6000/MPU-6050 Product Specification PS-MPU-6000A-00 rev. 3.4 (2013), tables 6.1
@@ -42,6 +44,9 @@ Default error figures (keys left out) come from the parts on MatrixPilot's board
 - Honeywell HMC5883L datasheet (gain 1090 LSB/gauss at ±1.3 Ga): 0.92 mG = 0.092 µT per LSB,
   output clipped at 2047 counts (≈188 µT), noise floor 2 mG = 0.2 µT.
 - MatrixPilot reads the magnetometer at 4 Hz with 0.085 s latency (the seed).
+- u-blox NEO-M8 data sheet (UBX-15031086): velocity accuracy 0.05 m/s (horizontal); the vertical
+  0.1 m/s and the 0.1 s latency are estimates. No GPS unless gps_rate_hz is set (MatrixPilot's
+  u-blox runs at 4 Hz).
 Estimates, not datasheet figures (the datasheets give none): the bias random walks (a drift of
 ≈0.05 °/s and ≈2 mg over 10 minutes at constant temperature, small against the datasheet's
 temperature ranges of ±20 °/s and ±35 mg), the airspeed noise and threshold. Installation errors (hard and
@@ -101,6 +106,9 @@ CONFIG_KEYS: dict[str, tuple] = {
     "mag_latency_s": ((), 0.085, "age of a delivered sample, s"),
     "airspeed_noise_mps": ((), 0.3, "white noise per sample (standard deviation), m/s (estimate)"),
     "airspeed_threshold_mps": ((), 2.0, "readings below this are reported as 0, m/s (estimate)"),
+    "gps_rate_hz": ((), 0.0, "GPS velocity fixes per second, Hz (0: no GPS)"),
+    "gps_latency_s": ((), 0.1, "age of a delivered fix, s (estimate)"),
+    "gps_velocity_noise_mps": ((3,), (0.05, 0.05, 0.1), "white noise per fix (standard deviation), NED, m/s"),
 }
 
 # Keys that must be strictly positive, and those that must not be negative.
@@ -109,6 +117,7 @@ _NON_NEGATIVE = (
     "gyro_bias_walk_dps_per_sqrt_s", "gyro_noise_density_dps_per_sqrt_hz", "gyro_lsb_dps",
     "accel_bias_walk_mps2_per_sqrt_s", "accel_noise_density_mps2_per_sqrt_hz", "accel_lsb_mps2",
     "mag_noise_ut", "mag_lsb_ut", "mag_latency_s", "airspeed_noise_mps", "airspeed_threshold_mps",
+    "gps_rate_hz", "gps_latency_s",
 )
 
 
@@ -122,6 +131,7 @@ def ideal_config() -> dict:
         "accel_scale_pct": zero3[:], "accel_cross_axis_pct": [row[:] for row in zero33], "accel_bias_mps2": zero3[:],
         "accel_bias_walk_mps2_per_sqrt_s": 0.0, "accel_noise_density_mps2_per_sqrt_hz": 0.0, "accel_lsb_mps2": 0.0,
         "mag_noise_ut": 0.0, "mag_lsb_ut": 0.0, "airspeed_noise_mps": 0.0, "airspeed_threshold_mps": 0.0,
+        "gps_velocity_noise_mps": zero3[:],
     }
 
 
@@ -166,6 +176,8 @@ def resolve_config(config: dict | None, chip_generator: np.random.Generator) -> 
     for key in _NON_NEGATIVE:
         if resolved[key] < 0.0:
             raise ValueError(f"sensors.{key}: must be >= 0, got {resolved[key]}")
+    if min(resolved["gps_velocity_noise_mps"]) < 0.0:
+        raise ValueError(f"sensors.gps_velocity_noise_mps: must be >= 0, got {resolved['gps_velocity_noise_mps']}")
     for key in ("gyro_cross_axis_pct", "accel_cross_axis_pct"):
         if any(resolved[key][i][i] != 0.0 for i in range(3)):
             raise ValueError(f"sensors.{key}: the diagonal must be zero (per-axis scale goes in the *_scale_pct key)")
@@ -237,14 +249,17 @@ class _TriaxialSensor:
 class SensorSample:
     """One IMU step's readings; `values` is what the estimator FMU takes, in its input order."""
 
-    __slots__ = ("values", "gyro", "accel", "mag", "mag_count")
+    __slots__ = ("values", "gyro", "accel", "mag", "gps_velocity", "mag_count", "gps_count")
 
     def __init__(self) -> None:
-        self.values = np.zeros(10)  # gyro(3) rad/s, accel(3) m/s², mag(3) µT, airspeed m/s
+        # gyro(3) rad/s, accel(3) m/s², mag(3) µT, airspeed m/s, GPS velocity(3) m/s NED
+        self.values = np.zeros(13)
         self.gyro = self.values[0:3]
         self.accel = self.values[3:6]
         self.mag = self.values[6:9]
+        self.gps_velocity = self.values[10:13]
         self.mag_count = 0
+        self.gps_count = 0
 
     @property
     def airspeed(self) -> float:
@@ -255,7 +270,7 @@ class SensorSample:
 _TRUTH_INDEX = {name: start for name, start, _ in TRUTH_LAYOUT}
 _DCM, _RATE = _TRUTH_INDEX["dcm"], _TRUTH_INDEX["body_rate"]
 _ANGULAR_ACCEL, _FORCE = _TRUTH_INDEX["body_angular_accel"], _TRUTH_INDEX["specific_force"]
-_AIRSPEED = _TRUTH_INDEX["airspeed"]
+_AIRSPEED, _VELOCITY = _TRUTH_INDEX["airspeed"], _TRUTH_INDEX["velocity_ned"]
 
 
 class _NoiseRows:
@@ -294,7 +309,9 @@ class SensorModel:
             math.isfinite(imu_rate_hz) and imu_rate_hz > 0
         ):
             raise ValueError(f"sensors: imu_rate_hz must be a positive finite number, got {imu_rate_hz!r}")
-        chip, imu_noise, mag_noise = (np.random.Generator(np.random.PCG64(s)) for s in np.random.SeedSequence(seed).spawn(3))
+        # (spawn(n)'s first children do not depend on n: adding a stream leaves the others alone)
+        chip, imu_noise, mag_noise, gps_noise = (
+            np.random.Generator(np.random.PCG64(s)) for s in np.random.SeedSequence(seed).spawn(4))
         self.config = resolve_config(config, chip)
         c = self.config
         self.imu_rate_hz = float(imu_rate_hz)
@@ -346,12 +363,15 @@ class SensorModel:
         self._mag_noise = _NoiseRows(mag_noise, [c["mag_noise_ut"]] * 3, block_rows=256)
         self.mag_period = 1.0 / c["mag_rate_hz"]
         self.mag_latency = c["mag_latency_s"]
-        self._mag_first_time: float | None = None
-        self._mag_next_index = 0
-        # Attitude history for the latency, a ring of (time, dcm as 9 floats): twice the latency's
-        # worth of steps plus a margin, so a caller stepping somewhat faster than imu_rate_hz is
-        # still covered. Plain lists: storing one is a slice, not an array copy.
-        self._history: list = [None] * (int(math.ceil(2.0 * self.mag_latency * self.imu_rate_hz)) + 4)
+        self._mag_schedule = _Schedule(self.mag_period)
+        self._gps_noise = _NoiseRows(gps_noise, c["gps_velocity_noise_mps"], block_rows=256)
+        self.gps_latency = c["gps_latency_s"]
+        self._gps_schedule = _Schedule(1.0 / c["gps_rate_hz"]) if c["gps_rate_hz"] > 0.0 else None
+        # Truth history for the latencies, a ring of (time, dcm as 9 floats, velocity as 3): twice
+        # the longer latency's worth of steps plus a margin, so a caller stepping somewhat faster
+        # than imu_rate_hz is still covered. Plain lists: storing one is a slice, not an array copy.
+        latency = max(self.mag_latency, self.gps_latency if self._gps_schedule else 0.0)
+        self._history: list = [None] * (int(math.ceil(2.0 * latency * self.imu_rate_hz)) + 4)
         self._history_head = -1
         self._history_count = 0
         self._last_time = -math.inf
@@ -393,42 +413,52 @@ class SensorModel:
         head = self._history_head + 1
         if head == len(self._history):
             head = 0
-        self._history[head] = (time, state[_DCM : _DCM + 9])
+        self._history[head] = (time, state[_DCM : _DCM + 9], state[_VELOCITY : _VELOCITY + 3])
         self._history_head = head
         if self._history_count < len(self._history):
             self._history_count += 1
-        if self._mag_first_time is None:
-            self._mag_first_time = time
-        # Deliver when this step reaches the next scheduled instant (at most one per step; missed
-        # instants, if the IMU is slower than the magnetometer, are skipped).
-        if time >= self._mag_first_time + self._mag_next_index * self.mag_period - 1e-9:
+        if self._mag_schedule.due(time):
             self._deliver_mag(time)
-            self._mag_next_index = int(math.floor((time - self._mag_first_time) / self.mag_period + 1e-9)) + 1
+        if self._gps_schedule is not None and self._gps_schedule.due(time):
+            self._deliver_gps(time)
 
         speed = state[_AIRSPEED] + n[12]
         values[9] = speed if speed >= self._airspeed_threshold else 0.0
         return self._sample
 
-    def attitude_at(self, time: float) -> np.ndarray:
-        """The truth attitude at `time`, interpolated between the remembered steps either side."""
+    def _bracket(self, time: float) -> tuple:
+        """(older entry, newer entry, fraction of the way from the older to the newer) of the
+        remembered steps around `time`; one entry twice and fraction 0 at or beyond either end
+        of a history that reaches back to the first truth."""
         history, size = self._history, len(self._history)
-        newer = self._history_head
-        newer_time, newer_dcm = history[newer]
-        if time >= newer_time:
-            return np.reshape(newer_dcm, (3, 3))
+        newer = history[self._history_head]
+        if time >= newer[0]:
+            return newer, newer, 0.0
+        index = self._history_head
         for _ in range(self._history_count - 1):
-            older = newer - 1 if newer > 0 else size - 1
-            older_time, older_dcm = history[older]
-            if older_time <= time:
-                fraction = (time - older_time) / (newer_time - older_time)
-                return interpolate_rotation(np.reshape(older_dcm, (3, 3)), np.reshape(newer_dcm, (3, 3)), fraction)
-            newer, newer_time, newer_dcm = older, older_time, older_dcm
+            index = index - 1 if index > 0 else size - 1
+            older = history[index]
+            if older[0] <= time:
+                return older, newer, (time - older[0]) / (newer[0] - older[0])
+            newer = older
         if self._history_count < size:
-            return np.reshape(newer_dcm, (3, 3))  # before the first truth: hold the first attitude
+            return newer, newer, 0.0  # before the first truth: hold the first one
         raise ValueError(
-            f"sensors: the attitude at t = {time} s is older than the remembered history; "
+            f"sensors: the truth at t = {time} s is older than the remembered history; "
             f"call sample() once per IMU step at imu_rate_hz = {self.imu_rate_hz}"
         )
+
+    def attitude_at(self, time: float) -> np.ndarray:
+        """The truth attitude at `time`, interpolated between the remembered steps either side."""
+        older, newer, fraction = self._bracket(time)
+        if older is newer:
+            return np.reshape(newer[1], (3, 3))
+        return interpolate_rotation(np.reshape(older[1], (3, 3)), np.reshape(newer[1], (3, 3)), fraction)
+
+    def velocity_at(self, time: float) -> list:
+        """The truth velocity (NED) at `time`, interpolated linearly between the remembered steps."""
+        older, newer, fraction = self._bracket(time)
+        return [a + fraction * (b - a) for a, b in zip(older[2], newer[2])]
 
     def _deliver_mag(self, time: float) -> None:
         field_body = self.attitude_at(time - self.mag_latency).T @ self.earth_field_ned
@@ -436,3 +466,27 @@ class SensorModel:
         bx, by, bz = field_body.tolist()
         self._sample.values[6:9] = self.mag.measure(bx, by, bz, nx, ny, nz)
         self._sample.mag_count += 1
+
+    def _deliver_gps(self, time: float) -> None:
+        noise = self._gps_noise.next()
+        self._sample.values[10:13] = [v + n for v, n in zip(self.velocity_at(time - self.gps_latency), noise)]
+        self._sample.gps_count += 1
+
+
+class _Schedule:
+    """Deliveries every `period` from the first sample on: `due(time)` is true at the IMU step that
+    reaches the next scheduled instant (at most once per step; instants missed when the IMU is
+    slower than the sensor are skipped)."""
+
+    def __init__(self, period: float) -> None:
+        self.period = period
+        self.first_time: float | None = None
+        self.next_index = 0
+
+    def due(self, time: float) -> bool:
+        if self.first_time is None:
+            self.first_time = time
+        if time < self.first_time + self.next_index * self.period - 1e-9:
+            return False
+        self.next_index = int(math.floor((time - self.first_time) / self.period + 1e-9)) + 1
+        return True

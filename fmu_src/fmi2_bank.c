@@ -14,6 +14,7 @@
 #include "fmi2FunctionTypes.h"
 
 #define MAX_FLAGS 16 /* Boolean and Integer outputs per instance that fit the scratch arrays */
+#define COUNTERS 2   /* the sample counters: magnetometer samples, GPS fixes */
 
 typedef struct {
     fmi2SetRealTYPE *setReal;
@@ -24,7 +25,7 @@ typedef struct {
     fmi2GetIntegerTYPE *getInteger;
     const fmi2ValueReference *inputs; /* the sample's Real inputs, in the sample buffer's order */
     size_t inputCount;
-    fmi2ValueReference magCount;      /* the magnetometer sample counter (Integer input) */
+    fmi2ValueReference counters[COUNTERS]; /* magCount, gpsCount (Integer inputs) */
     const fmi2ValueReference *reals;  /* outputs, read into outputs[i][0 ..] */
     size_t realCount;
     const fmi2ValueReference *booleans; /* then these, as 0.0 / 1.0 */
@@ -33,29 +34,30 @@ typedef struct {
     size_t integerCount;
 } Fmi2Bank;
 
-/* Step instance i = 0 .. count-1 from times[i] by h on `sample` and `magCount`: set the inputs,
- * set the counter if none was set yet (haveMagCounts[i] 0) or it differs from lastMagCounts[i],
- * doStep, advance times[i], read the outputs
+/* Step instance i = 0 .. count-1 from times[i] by h on `sample` and the sample counters `counts`
+ * (magCount, gpsCount): set the inputs, set the counters if none were set yet (haveCounts[i] 0) or
+ * they differ from lastCounts[i][..], doStep, advance times[i], read the outputs
  * into outputs[i]. statuses[i] gets each doStep status. Returns -1, or the index of the first
  * instance whose doStep failed (status above fmi2Warning); the instances after it are not
  * stepped. Returns -2 without stepping when the flag counts exceed MAX_FLAGS. */
 __attribute__((visibility("default"))) int fastrot_bank_step(
     const Fmi2Bank *bank, size_t count, fmi2Component const components[], fmi2Real times[],
-    int haveMagCounts[], fmi2Integer lastMagCounts[], fmi2Real *const outputs[], const fmi2Real sample[],
-    fmi2Integer magCount, fmi2Real h, fmi2Status statuses[])
+    int haveCounts[], fmi2Integer lastCounts[][COUNTERS], fmi2Real *const outputs[], const fmi2Real sample[],
+    const fmi2Integer counts[COUNTERS], fmi2Real h, fmi2Status statuses[])
 {
     if (bank->booleanCount > MAX_FLAGS || bank->integerCount > MAX_FLAGS) {
         return -2;
     }
     fmi2Boolean flags[MAX_FLAGS];
-    fmi2Integer counts[MAX_FLAGS];
+    fmi2Integer integerOutputs[MAX_FLAGS];
     for (size_t i = 0; i < count; ++i) {
         fmi2Component component = components[i];
         bank->setReal(component, bank->inputs, bank->inputCount, sample);
-        if (!haveMagCounts[i] || magCount != lastMagCounts[i]) {
-            bank->setInteger(component, &bank->magCount, 1, &magCount);
-            lastMagCounts[i] = magCount;
-            haveMagCounts[i] = 1;
+        if (!haveCounts[i] || counts[0] != lastCounts[i][0] || counts[1] != lastCounts[i][1]) {
+            bank->setInteger(component, bank->counters, COUNTERS, counts);
+            lastCounts[i][0] = counts[0];
+            lastCounts[i][1] = counts[1];
+            haveCounts[i] = 1;
         }
         statuses[i] = bank->doStep(component, times[i], h, fmi2True);
         if (statuses[i] > fmi2Warning) {
@@ -65,12 +67,12 @@ __attribute__((visibility("default"))) int fastrot_bank_step(
         fmi2Real *out = outputs[i];
         bank->getReal(component, bank->reals, bank->realCount, out);
         bank->getBoolean(component, bank->booleans, bank->booleanCount, flags);
-        bank->getInteger(component, bank->integers, bank->integerCount, counts);
+        bank->getInteger(component, bank->integers, bank->integerCount, integerOutputs);
         for (size_t j = 0; j < bank->booleanCount; ++j) {
             out[bank->realCount + j] = flags[j] ? 1.0 : 0.0;
         }
         for (size_t j = 0; j < bank->integerCount; ++j) {
-            out[bank->realCount + bank->booleanCount + j] = (fmi2Real)counts[j];
+            out[bank->realCount + bank->booleanCount + j] = (fmi2Real)integerOutputs[j];
         }
     }
     return -1;

@@ -92,8 +92,12 @@ _INPUTS = [
     Variable("airspeed", "Real", "input", "airspeed", None, C_DOUBLE,
              "Airspeed for the centripetal compensation omega x (V, 0, 0) of the accelerometer (0 = none)",
              "m/s", 0.0),
+    *_vector("gpsVelocity", 3, "input", "Velocity over the ground of the latest GPS fix, NED", "m/s",
+             [0.0, 0.0, 0.0]),
     Variable("magCount", "Integer", "input", "magCount", None, C_INT32,
              "Magnetometer sample counter: a sample is fused each time it changes", start=0),
+    Variable("gpsCount", "Integer", "input", "gpsCount", None, C_INT32,
+             "GPS fixes delivered so far (0: none): a fix is used each time it changes", start=0),
 ]
 
 _PARAMETERS = [
@@ -141,6 +145,15 @@ _PARAMETERS = [
             "Level each magnetometer sample with the accelerometer's down vector (averaged since the previous "
             "sample) instead of the estimate's own tilt, so that a tilt error does not read as tan(dip) times "
             "as much heading error (fastrot's addition, not in the seed)"),
+    _switch("gpsAiding",
+            "While the accelerometer's down vectors scatter over a revolution (a spin, where the centripetal "
+            "model omega x (V, 0, 0) is far off) and GPS fixes arrive, take the roll-pitch reference from the GPS "
+            "velocity's change against the accelerometer integrated in estimated earth axes (fastrot's "
+            "addition, not in the seed)"),
+    _real_parameter("gpsLatency", "s", 0.1, 0.0, 1.0,
+                    "Age of a GPS fix when it is handed over (an estimate for a u-blox receiver)"),
+    _real_parameter("gpsWindow", "s", 0.5, 0.0, 10.0,
+                    "Shortest time between the two GPS fixes one roll-pitch reference is formed from"),
 ]
 
 _DCM = [

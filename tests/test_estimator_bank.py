@@ -1,15 +1,20 @@
 """EstimatorBank steps several FMI 2 instances from C with the same FMI calls as each Estimator's
-own step: the outputs, the clock and the magnetometer counter must come out identical."""
+own step: the outputs, the clock and the sample counters must come out identical."""
 
 import ctypes
 
 import numpy as np
 import pytest
 
-from fastrot.estimator import Estimator, EstimatorBank, EstimatorError
+from fastrot.estimator import SAMPLE_INPUTS, Estimator, EstimatorBank, EstimatorError
 from test_fmu_streams import tumbling_stream
 
 STREAM = tumbling_stream(count=1500)
+# a GPS as well, so that both sample counters go through the bank: a fix every 50 samples (4 Hz)
+# of a velocity that changes, so that the GPS reference acts
+GPS_COUNT = np.arange(STREAM.samples.shape[0]) // 50
+GPS_VELOCITY = np.column_stack((20.0 + 0.1 * GPS_COUNT, np.sin(0.3 * GPS_COUNT), 0.5 * np.ones_like(GPS_COUNT)))
+SAMPLES = np.hstack((STREAM.samples, GPS_VELOCITY))
 # different parameters per instance, so that a mix-up between instances would show
 PARAMETERS = [{}, {"dizzyProof": False, "variableGain": False, "rotationUpdate": 0},
               {"kiRollPitch": 0.05, "kiYaw": 0.05, "gyroCalibrationMinRate": 1.0, "magLatency": 0.0123}]
@@ -20,27 +25,27 @@ def stepped_alone(samples, mag_count):
     for parameters in PARAMETERS:
         with Estimator(parameters) as estimator:
             rows = []
-            for row, count in zip(samples, mag_count):
+            for row, count, fixes in zip(samples, mag_count, GPS_COUNT):
                 buffer = np.ascontiguousarray(row)
-                estimator.step_buffer(ctypes.c_void_p(buffer.ctypes.data), int(count), STREAM.h)
+                estimator.step_buffer(ctypes.c_void_p(buffer.ctypes.data), int(count), STREAM.h, int(fixes))
                 rows.append(estimator.outputs.copy())
             outputs.append((np.array(rows), estimator.time))
     return outputs
 
 
 def test_bank_gives_what_each_estimator_gives_alone():
-    samples = STREAM.samples.copy()
+    samples = SAMPLES.copy()
     samples[700, 0] = np.nan  # one rejected sample on the way
     alone = stepped_alone(samples, STREAM.mag_count)
     estimators = [Estimator(parameters, instance_name=f"e{i}") for i, parameters in enumerate(PARAMETERS)]
     try:
         bank = EstimatorBank(estimators)
-        buffer = np.zeros(10)
+        buffer = np.zeros(len(SAMPLE_INPUTS))
         pointer = ctypes.c_void_p(buffer.ctypes.data)
         recorded = [[] for _ in estimators]
-        for row, count in zip(samples, STREAM.mag_count):
+        for row, count, fixes in zip(samples, STREAM.mag_count, GPS_COUNT):
             buffer[:] = row
-            bank.step_buffer(pointer, int(count), STREAM.h)
+            bank.step_buffer(pointer, int(count), STREAM.h, int(fixes))
             for rows, estimator in zip(recorded, estimators):
                 rows.append(estimator.outputs.copy())
         bank.close()
@@ -49,7 +54,7 @@ def test_bank_gives_what_each_estimator_gives_alone():
             assert estimator.time == expected_time
             assert estimator.rejected_samples == 1
         # handed back: each estimator steps on by itself as if it had never been in a bank
-        assert estimators[0]._last_mag_count == STREAM.mag_count[-1]
+        assert estimators[0]._last_counts == (STREAM.mag_count[-1], GPS_COUNT[-1])
         assert not np.array_equal(recorded[0][-1], recorded[1][-1])
     finally:
         for estimator in estimators:
@@ -60,7 +65,7 @@ def test_a_refused_step_names_the_instance():
     estimators = [Estimator(instance_name="first"), Estimator(instance_name="second")]
     try:
         bank = EstimatorBank(estimators)
-        buffer = np.ascontiguousarray(STREAM.samples[0])
+        buffer = np.ascontiguousarray(SAMPLES[0])
         with pytest.raises(EstimatorError, match="'first'"):
             bank.step_buffer(ctypes.c_void_p(buffer.ctypes.data), 0, -1.0)
     finally:

@@ -11,7 +11,7 @@ import pytest
 from fmpy import read_model_description
 
 from fastrot import fmu
-from fastrot.estimator import SAMPLE_INPUTS, Estimator
+from fastrot.estimator import SAMPLE_INPUTS_WITHOUT_GPS, Estimator
 from test_fmu_streams import tumbling_stream
 
 STREAM = tumbling_stream(count=2000)
@@ -129,7 +129,7 @@ def test_hundred_interleaved_instances_stay_independent(fmi_version):
 
 
 def write_input_csv(path, stream, count):
-    names = list(SAMPLE_INPUTS) + ["magCount"]
+    names = list(SAMPLE_INPUTS_WITHOUT_GPS) + ["magCount"]  # no GPS: its inputs keep their start values
     with open(path, "w", newline="") as file:
         writer = csv.writer(file)
         writer.writerow(["time", *names])

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from fastrot import fmu
-from fastrot.estimator import SAMPLE_INPUTS, Estimator
+from fastrot.estimator import SAMPLE_INPUTS_WITHOUT_GPS, Estimator
 
 libcosimpy = pytest.importorskip("libcosimpy", reason="libcosimpy ships wheels for x86_64 Linux only")
 from fmpy import read_model_description  # noqa: E402
@@ -36,7 +36,7 @@ def test_libcosim_runs_the_fmu_to_the_same_outputs():
     assert execution.step(step_count=steps)
     through_libcosim = observer.last_real_values(index, [references[name] for name in OUTPUTS])
 
-    row = np.array([SAMPLE[name] for name in SAMPLE_INPUTS])
+    row = np.array([SAMPLE[name] for name in SAMPLE_INPUTS_WITHOUT_GPS])  # no GPS
     with Estimator() as estimator:
         result = estimator.run(np.tile(row, (steps, 1)), np.ones(steps, dtype=np.int64), h)
     through_fmpy = [*result["q"][-1], *result["gyro_gain"][-1], *result["gyro_drift"][-1],

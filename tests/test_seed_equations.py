@@ -33,6 +33,7 @@ DCM_2010 = {
     "rotationUpdate": 2,
     "magLatencyCompensation": False,
     "magLevelFromAccel": False,
+    "gpsAiding": False,
     "magLatency": 0.0,
 }
 

@@ -19,7 +19,8 @@ def ideal(**overrides):
 
 
 def run_inputs(model, rates=None, forces=None, rate=IMU_RATE):
-    """Feed rows of body rates / specific forces (held dcm = I) and return the (N, 10) readings."""
+    """Feed rows of body rates / specific forces (held dcm = I) and return the (N, 10) readings
+    (gyro, accel, mag, airspeed; no GPS)."""
     count = len(rates if rates is not None else forces)
     truth = Truth()
     out = np.empty((count, 10))
@@ -29,7 +30,7 @@ def run_inputs(model, rates=None, forces=None, rate=IMU_RATE):
             truth.body_rate[...] = rates[k]
         if forces is not None:
             truth.specific_force[...] = forces[k]
-        out[k] = model.sample(truth).values
+        out[k] = model.sample(truth).values[:10]
     return out
 
 
@@ -179,6 +180,49 @@ def test_magnetometer_rate_counter_and_hold():
     assert counts[-1] == 91
 
 
+def gps_flight(config, duration_s=20.0):
+    """A truth whose NED velocity changes smoothly, v = (10 + t, 5 sin t, 2 cos 0.5 t), sampled by
+    `config`'s model: (times, GPS velocity readings, fix counters, the velocity function)."""
+    def velocity(t):
+        return np.array([10.0 + t, 5.0 * math.sin(t), 2.0 * math.cos(0.5 * t)])
+
+    model = SensorModel(config, seed=5, imu_rate_hz=IMU_RATE)
+    truth = Truth()
+    times, readings, counts = [], [], []
+    for k in range(int(duration_s * IMU_RATE) + 1):
+        truth.time = k / IMU_RATE
+        truth.velocity_ned[...] = velocity(truth.time)
+        sample = model.sample(truth)
+        times.append(truth.time)
+        readings.append(sample.gps_velocity.copy())
+        counts.append(sample.gps_count)
+    return np.array(times), np.array(readings), np.array(counts), velocity
+
+
+def test_gps_fixes_carry_the_velocity_of_their_measurement_instant():
+    times, readings, counts, velocity = gps_flight(ideal(gps_rate_hz=4.0, gps_latency_s=0.1234))
+    fixes = np.flatnonzero(np.diff(counts, prepend=0))
+    np.testing.assert_allclose(np.diff(times[fixes]), 0.25, atol=1e-12)
+    assert counts[0] == 1 and counts[-1] == 81
+    for first, index in enumerate(fixes):
+        if times[index] < 0.1234:
+            continue  # before the first truth: its velocity is held
+        # linear interpolation between 5 ms steps of a smooth velocity: second order in the step
+        np.testing.assert_allclose(readings[index], velocity(times[index] - 0.1234), atol=2e-5)
+        end = fixes[first + 1] if first + 1 < len(fixes) else len(times)
+        assert np.all(readings[index:end] == readings[index])  # held until the next fix
+
+
+def test_gps_noise_recovered_and_no_gps_by_default():
+    times, readings, counts, velocity = gps_flight(ideal(gps_rate_hz=10.0, gps_velocity_noise_mps=[0.05, 0.05, 0.1]),
+                                                   duration_s=300.0)
+    fixes = np.flatnonzero(np.diff(counts, prepend=0))[1:]
+    errors = readings[fixes] - np.array([velocity(t - 0.1) for t in times[fixes]])
+    np.testing.assert_allclose(errors.std(axis=0), [0.05, 0.05, 0.1], rtol=0.06)
+    _, readings, counts, _ = gps_flight(ideal(), duration_s=2.0)
+    assert not counts.any() and not readings.any()
+
+
 def test_magnetometer_noise_recovered():
     model = SensorModel(ideal(mag_noise_ut=0.2, mag_hard_iron_ut=[4.0, -2.0, 1.0]), seed=12, imu_rate_hz=20.0)
     table = Turntable(board_pitch_deg=10.0)
@@ -279,6 +323,8 @@ def test_interpolate_rotation_constant_rate():
         ({"gyro_power_up_calibration": "yes"}, "gyro_power_up_calibration"),
         ({"mag_latency_s": "85 ms"}, "mag_latency_s"),
         ({"mag_soft_iron": [[1, 0, 0], [0, 1, 0], [0, 0, float("inf")]]}, "mag_soft_iron"),
+        ({"gps_rate_hz": -4.0}, "gps_rate_hz"),
+        ({"gps_velocity_noise_mps": [0.05, -0.05, 0.1]}, "gps_velocity_noise_mps"),
     ],
 )
 def test_bad_configuration_names_the_key(config, message):

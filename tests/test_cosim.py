@@ -35,7 +35,7 @@ gyro_scale_pct = [0.0, 0.0, 2.0]
 kiYaw = 0.02
 
 [shadows]
-dcm_2010 = { dizzyProof = false, variableGain = false, gyroCalibration = false, rotationUpdate = 0, magLatencyCompensation = false, magLevelFromAccel = false }
+dcm_2010 = { dizzyProof = false, variableGain = false, gyroCalibration = false, rotationUpdate = 0, magLatencyCompensation = false, magLevelFromAccel = false, gpsAiding = false }
 
 [[phases]]
 name = "rest"

@@ -15,13 +15,13 @@ SCENARIOS = sorted((Path(__file__).resolve().parent.parent / "scenarios").glob("
 #: scenario name -> why its thresholds are not met (measured; see the issue notes)
 KNOWN_FAILURES: dict[str, str] = {
     "three_axis": (
-        "measured (seed 15): the final gains pass (roll 0.03 %, pitch 0.34 %, yaw 0.07 %; bound 0.5 %), but two "
-        "per-phase targets of 0.1 % do not: the yaw gain after the spin is 0.26 % off, because at 44 deg angle of "
-        "attack the compensated accelerometer is 38 m/s^2 off, its down vectors scatter and Eq. 7 hears only the "
-        "magnetometer; the pitch gain after the loops is 0.32 % off and wanders (-1.6 ... +0.3 % over the five "
-        "rounds), because the loops turn at 60-70 deg/s with a x1.5 boost and lift-induced compensation errors "
-        "(omega x (V,0,0) with V off body x; with the true air velocity vector the residual is 0.2 m/s^2). "
-        "Even the final pitch gain passes by the luck of the draw: 0.33-0.69 % on seeds 0-4 (3 of 6 seeds over 0.5 %)"
+        "measured (seed 15): the roll gain calibrates (0.01 %), the yaw and pitch gains do not: the yaw gain ends "
+        "2.1 % off, because with the GPS reference right in the spin a steady spin about n shows Eq. 7 only the "
+        "n^2-weighted sum of the gain errors, and the spin comes while the roll gain is still 2.7 % off (measured: "
+        "that sum ends at 0.11 %); the pitch gain after the loops is 0.53 % off and wanders (-1.4 ... +0.2 % over "
+        "the five rounds), because the loops turn at 60-70 deg/s with a x1.5 boost and lift-induced compensation "
+        "errors (omega x (V,0,0) with V off body x; with the true air velocity vector the residual is 0.2 m/s^2). "
+        "On seeds 0-4 the final pitch gain is 0.41-0.59 % off and the yaw gain 1.87-2.19 %"
     ),
 }
 

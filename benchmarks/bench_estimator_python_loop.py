@@ -14,7 +14,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from fastrot.estimator import SAMPLE_INPUTS, Estimator  # noqa: E402
+from fastrot.estimator import SAMPLE_INPUTS_WITHOUT_GPS, Estimator  # noqa: E402
 
 
 def stream(count: int, h: float):
@@ -50,7 +50,7 @@ def time_run(estimator, samples, mag_count, h):
 def time_public_api(estimator, samples, mag_count, h):
     """fmpy's own setReal / setInteger / doStep / getReal per step, for comparison."""
     slave, variables = estimator.slave, estimator._variables
-    inputs = [variables[name].valueReference for name in SAMPLE_INPUTS]
+    inputs = [variables[name].valueReference for name in SAMPLE_INPUTS_WITHOUT_GPS]  # the stream has no GPS
     count_vr = [variables["magCount"].valueReference]
     outputs = [v.valueReference for v in estimator.model_description.modelVariables
                if v.causality == "output" and v.type in ("Real", "Float64")]

@@ -337,17 +337,18 @@ class Estimator:
 
         return advance, read_outputs
 
-    def step(self, gyro, accel, mag, mag_count, airspeed, h, gps_velocity=(0.0, 0.0, 0.0), gps_count=0) -> int:
+    def step(self, gyro, accel, mag, mag_count, airspeed, h, gps_velocity=None, gps_count=0) -> int:
         """Consume one IMU sample (gyro rad/s, accel m/s^2, mag any unit, magnetometer sample
-        counter, airspeed m/s; GPS velocity NED m/s and fix counter, 0 without a GPS) and advance
-        by h seconds. Returns the FMI status: 0 OK, 1 a rejected sample (the estimate held; see
+        counter, airspeed m/s; the GPS fix's velocity NED m/s, kept from the last call when None,
+        and the fix counter, 0 without a GPS) and advance by h seconds. Returns the FMI status: 0 OK, 1 a rejected sample (the estimate held; see
         `messages`). A refused step raises EstimatorError."""
         inputs = self._inputs
         inputs[0:3] = gyro
         inputs[3:6] = accel
         inputs[6:9] = mag
         inputs[9] = airspeed
-        inputs[10:13] = gps_velocity
+        if gps_velocity is not None:
+            inputs[10:13] = gps_velocity
         return self._advance(self._inputs_pointer, (int(mag_count), int(gps_count)), h)
 
     def step_buffer(self, values_pointer: ctypes.c_void_p, mag_count: int, h: float, gps_count: int = 0) -> int:

@@ -67,6 +67,9 @@
 #define GPS_REFERENCE_LIFETIME 1.0 /* s */
 /* Fixes further apart than gpsWindow plus this are not compared (a GPS outage in between). */
 #define GPS_MAX_EXTRA_SPAN 1.0 /* s */
+/* Fixes come at whole multiples of their period, so a span can be gpsWindow exactly: this much
+ * slack keeps the last bit of the clock (a sum of step sizes) from deciding which fix is used. */
+#define GPS_SPAN_SLACK 1e-9 /* s */
 
 /* ------------------------------------------------------------------------------------------ */
 /* Small vector helpers on double[3].                                                          */
@@ -641,7 +644,7 @@ static void take_gps_fix(DcmState *state, const DcmParams *p, const DcmInputs *i
     for (int age = 0; age < state->gpsFixCount; ++age) {
         const int k = (state->gpsFixHead - age + DCM_GPS_FIXES) % DCM_GPS_FIXES;
         const double span = when - state->gpsFixTime[k];
-        if (span < p->gpsWindow || !(span > 0.0)) continue;
+        if (span < p->gpsWindow - GPS_SPAN_SLACK || !(span > 0.0)) continue;
         if (span <= p->gpsWindow + GPS_MAX_EXTRA_SPAN) {
             double m[3], r[3];
             for (int i = 0; i < 3; ++i) {

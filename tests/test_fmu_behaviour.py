@@ -11,7 +11,7 @@ import pytest
 from fmpy import read_model_description
 
 from fastrot import fmu
-from fastrot.estimator import SAMPLE_INPUTS_WITHOUT_GPS, Estimator
+from fastrot.estimator import SAMPLE_INPUTS, SAMPLE_INPUTS_WITHOUT_GPS, Estimator
 from test_fmu_streams import tumbling_stream
 
 STREAM = tumbling_stream(count=2000)
@@ -128,14 +128,16 @@ def test_hundred_interleaved_instances_stay_independent(fmi_version):
             assert not np.array_equal(result["q"][-1], interleaved[(i + 1) % count][0:4])
 
 
-def write_input_csv(path, stream, count):
-    names = list(SAMPLE_INPUTS_WITHOUT_GPS) + ["magCount"]  # no GPS: its inputs keep their start values
+def write_input_csv(path, samples, counters: dict, h, count):
+    """fmpy's --input-file CSV: the sample columns (SAMPLE_INPUTS, or without the GPS ones, which
+    then keep their start values), then each counter input {name: values}."""
+    names = list(SAMPLE_INPUTS if samples.shape[1] == len(SAMPLE_INPUTS) else SAMPLE_INPUTS_WITHOUT_GPS)
     with open(path, "w", newline="") as file:
         writer = csv.writer(file)
-        writer.writerow(["time", *names])
+        writer.writerow(["time", *names, *counters])
         for k in range(count):
-            writer.writerow([repr(k * stream.h), *(repr(float(v)) for v in stream.samples[k]),
-                             int(stream.mag_count[k])])
+            writer.writerow([repr(k * h), *(repr(float(v)) for v in samples[k]),
+                             *(int(values[k]) for values in counters.values())])
 
 
 @pytest.mark.parametrize("fmi_version", [2, 3])
@@ -144,7 +146,7 @@ def test_fmpy_simulate_runs_it_from_a_csv_of_samples(fmi_version, tmp_path):
     the sample of its start time, so its result is what the driver computes from the same rows."""
     count = 400
     fmu_path = fmu.build(fmi_version)
-    write_input_csv(tmp_path / "samples.csv", STREAM, count)
+    write_input_csv(tmp_path / "samples.csv", STREAM.samples, {"magCount": STREAM.mag_count}, STREAM.h, count)
     outputs = ["q[1]", "q[2]", "q[3]", "q[4]", "gyroGain[3]", "rejectedSamples"]
     fmpy_command = [shutil.which("fmpy")] if shutil.which("fmpy") else [sys.executable, "-m", "fmpy"]
     command = [*fmpy_command, "simulate", str(fmu_path),

@@ -16,9 +16,10 @@ SCENARIOS = sorted((Path(__file__).resolve().parent.parent / "scenarios").glob("
 KNOWN_FAILURES: dict[str, str] = {
     "three_axis": (
         "measured (seed 15): the roll gain calibrates (0.01 %), the yaw and pitch gains do not: the yaw gain ends "
-        "1.9 % off, because with the GPS reference right in the spin a steady spin about n shows Eq. 7 only the "
-        "n^2-weighted sum of the gain errors, and the spin comes while the roll gain is still 2.4 % off (measured: "
-        "that sum ends at 0.14 %); the pitch gain after the loops is 0.53 % off and wanders (about +-1 % over "
+        "1.9 % off: with the GPS reference right in the spin, a steady spin about n shows Eq. 7 only the "
+        "n^2-weighted sum of the gain errors (it ends at 0.14 %, with the roll gain 2.4 % off during the spin), "
+        "and flown roll first the spin still leaves the yaw gain 2-3 % off (the shadow no_gps_aiding ends it at "
+        "0.08 %); the pitch gain after the loops is 0.53 % off and wanders (about +-1 % over "
         "the five rounds), because the loops turn at 60-70 deg/s with a x1.5 boost and lift-induced compensation "
         "errors (omega x (V,0,0) with V off body x; with the true air velocity vector the residual is 0.2 m/s^2). "
         "On seeds 0-4 the final pitch gain is 0.40-0.50 % off and the yaw gain 1.61-2.04 %"

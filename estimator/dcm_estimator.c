@@ -122,6 +122,11 @@ static void times(double R[3][3], const double v[3], double out[3]) {
     for (int i = 0; i < 3; ++i) out[i] = dot3(R[i], v);
 }
 
+/* out = R^T v */
+static void times_transposed(double R[3][3], const double v[3], double out[3]) {
+    for (int i = 0; i < 3; ++i) out[i] = R[0][i] * v[0] + R[1][i] * v[1] + R[2][i] * v[2];
+}
+
 /* ------------------------------------------------------------------------------------------ */
 /* Rotations.                                                                                  */
 
@@ -633,10 +638,9 @@ static int force_total_at(const DcmState *state, double when, double total[3]) {
  * the accelerometer's down vectors scatter over a revolution (revolution_down), and e is fresh.
  * Elsewhere the accelerometer is better: at 560 deg/s of roll, where (V, 0, 0) holds, the GPS
  * reference, 0.4 s old on average and held for a quarter second, raised the rolling dive's peak
- * error from 15.9 to 26.5 deg. Each fix is taken at its
- * measurement instant, gpsLatency before it is handed over, and compared with the newest fix at
- * least gpsWindow older (velocity noise enters r divided by T). ArduPilot's DCM compares the same
- * two quantities. */
+ * error from 15.9 to 26.5 deg. Each fix is taken at its measurement instant, gpsLatency before
+ * it is handed over, and compared with the newest fix at least gpsWindow older (velocity noise
+ * enters r divided by T). ArduPilot's DCM compares the same two quantities. */
 static void take_gps_fix(DcmState *state, const DcmParams *p, const DcmInputs *in) {
     const double when = state->time - p->gpsLatency;
     double total[3];
@@ -652,10 +656,10 @@ static void take_gps_fix(DcmState *state, const DcmParams *p, const DcmInputs *i
                 r[i] = (in->gpsVelocity[i] - state->gpsFixVelocity[k][i]) / span;
             }
             r[2] -= STANDARD_GRAVITY;
-            const double norms = norm3(m) * norm3(r);
-            if (norm3(m) > FREE_FALL_ACCEL && norm3(r) > FREE_FALL_ACCEL) {
+            const double m_norm = norm3(m), r_norm = norm3(r);
+            if (m_norm > FREE_FALL_ACCEL && r_norm > FREE_FALL_ACCEL) {
                 cross3(m, r, state->gpsErrorEarth);
-                scale3(state->gpsErrorEarth, 1.0 / norms);
+                scale3(state->gpsErrorEarth, 1.0 / (m_norm * r_norm));
                 state->gpsErrorEarth[2] = 0.0;
                 state->gpsErrorTime = state->time;
                 state->haveGpsError = 1;
@@ -815,13 +819,7 @@ DcmStatus dcm_step(DcmState *state, const DcmParams *p, const DcmInputs *in, dou
     /* the GPS reference stands in for a scattered accelerometer (take_gps_fix) */
     const int gps_reference = p->gpsAiding && state->haveGpsError && state->accelScattered &&
                               state->time - state->gpsErrorTime <= GPS_REFERENCE_LIFETIME;
-    if (gps_reference) {
-        /* R^T e: the held earth-axes error in body axes */
-        for (int i = 0; i < 3; ++i) {
-            e_rp[i] = state->R[0][i] * state->gpsErrorEarth[0] + state->R[1][i] * state->gpsErrorEarth[1] +
-                      state->R[2][i] * state->gpsErrorEarth[2];
-        }
-    }
+    if (gps_reference) times_transposed(state->R, state->gpsErrorEarth, e_rp); /* in body axes */
     if (measured_down(state, in, omega_gyro, down_measured)) {
         if (!gps_reference) cross3(down_measured, state->R[2], e_rp);
         double down_earth[3];

@@ -340,8 +340,9 @@ class Estimator:
     def step(self, gyro, accel, mag, mag_count, airspeed, h, gps_velocity=None, gps_count=0) -> int:
         """Consume one IMU sample (gyro rad/s, accel m/s^2, mag any unit, magnetometer sample
         counter, airspeed m/s; the GPS fix's velocity NED m/s, kept from the last call when None,
-        and the fix counter, 0 without a GPS) and advance by h seconds. Returns the FMI status: 0 OK, 1 a rejected sample (the estimate held; see
-        `messages`). A refused step raises EstimatorError."""
+        and the fix counter, 0 without a GPS) and advance by h seconds. Returns the FMI status:
+        0 OK, 1 a rejected sample (the estimate held; see `messages`). A refused step raises
+        EstimatorError."""
         inputs = self._inputs
         inputs[0:3] = gyro
         inputs[3:6] = accel

@@ -15,6 +15,7 @@ from fastrot.cli import main
 from fastrot.metrics import attitude_error_deg
 from fastrot.runner import SENSOR_CSV_COLUMNS, run_scenario
 from fastrot.scenario import ScenarioError, load_scenario
+from test_fmu_behaviour import fmpy_simulate, quaternions
 
 TURNTABLE = """
 [scenario]
@@ -124,15 +125,9 @@ def test_sensor_csv_replays_through_fmpy_to_the_same_estimate(turntable_run):
     rows = 400
     h = 1.0 / scenario.imu_rate_hz
     start_values = [str(v) for name, value in scenario.estimator.items() for v in (name, value)]
-    fmpy_command = [shutil.which("fmpy")] if shutil.which("fmpy") else [sys.executable, "-m", "fmpy"]
-    command = [*fmpy_command, "simulate", str(fmu.build(2)), "--input-file", str(out / "sensors.csv"),
-               "--output-file", str(out / "replay.csv"), "--step-size", repr(h), "--output-interval", repr(h),
-               "--stop-time", repr((rows - 1) * h), "--output-variables", "q[1]", "q[2]", "q[3]", "q[4]",
-               "--start-values", *start_values]
-    completed = subprocess.run(command, capture_output=True, text=True, timeout=120)
-    assert completed.returncode == 0, completed.stderr
-    table = np.genfromtxt(out / "replay.csv", delimiter=",", names=True, deletechars="")
-    replayed = np.column_stack([table[f"q[{i}]"] for i in range(1, 5)])
+    table = fmpy_simulate(fmu.build(2), out / "sensors.csv", out / "replay.csv", h, rows - 1,
+                          ["q[1]", "q[2]", "q[3]", "q[4]"], "--start-values", *start_values)
+    replayed = quaternions(table)
     np.testing.assert_allclose(replayed[1:rows], series["est_q"][1:rows], rtol=0, atol=1e-9)
 
 

@@ -140,6 +140,27 @@ def write_input_csv(path, samples, counters: dict, h, count):
                              *(int(values[k]) for values in counters.values())])
 
 
+# the fmpy command line of the installed fmpy
+FMPY = [shutil.which("fmpy")] if shutil.which("fmpy") else [sys.executable, "-m", "fmpy"]
+
+
+def fmpy_simulate(fmu_path, input_csv, output_csv, h, steps, outputs, *options):
+    """`fmpy simulate` (a subprocess) over `steps` steps of h with inputs from input_csv, with an
+    output row per step; returns the result table: row 0 is the initial state, row k + 1 follows
+    the step that consumed input row k. `options` go on the command line as they are."""
+    command = [*FMPY, "simulate", str(fmu_path), "--input-file", str(input_csv), "--output-file", str(output_csv),
+               "--step-size", repr(h), "--output-interval", repr(h), "--stop-time", repr(steps * h),
+               "--output-variables", *outputs, *options]
+    completed = subprocess.run(command, capture_output=True, text=True, timeout=120)
+    assert completed.returncode == 0, completed.stderr
+    return np.genfromtxt(output_csv, delimiter=",", names=True, deletechars="")
+
+
+def quaternions(table) -> np.ndarray:
+    """The q[1..4] columns of an fmpy result table, (rows, 4)."""
+    return np.column_stack([table[f"q[{i}]"] for i in range(1, 5)])
+
+
 @pytest.mark.parametrize("fmi_version", [2, 3])
 def test_fmpy_simulate_runs_it_from_a_csv_of_samples(fmi_version, tmp_path):
     """`fmpy simulate DcmEstimator.fmu --input-file samples.csv` (a subprocess): each step consumes
@@ -148,18 +169,10 @@ def test_fmpy_simulate_runs_it_from_a_csv_of_samples(fmi_version, tmp_path):
     fmu_path = fmu.build(fmi_version)
     write_input_csv(tmp_path / "samples.csv", STREAM.samples, {"magCount": STREAM.mag_count}, STREAM.h, count)
     outputs = ["q[1]", "q[2]", "q[3]", "q[4]", "gyroGain[3]", "rejectedSamples"]
-    fmpy_command = [shutil.which("fmpy")] if shutil.which("fmpy") else [sys.executable, "-m", "fmpy"]
-    command = [*fmpy_command, "simulate", str(fmu_path),
-               "--input-file", str(tmp_path / "samples.csv"), "--output-file", str(tmp_path / "out.csv"),
-               "--step-size", repr(STREAM.h), "--stop-time", repr((count - 1) * STREAM.h),
-               "--output-variables", *outputs]
-    completed = subprocess.run(command, capture_output=True, text=True, timeout=120)
-    assert completed.returncode == 0, completed.stderr
-    table = np.genfromtxt(tmp_path / "out.csv", delimiter=",", names=True, deletechars="")
+    table = fmpy_simulate(fmu_path, tmp_path / "samples.csv", tmp_path / "out.csv", STREAM.h, count - 1, outputs)
     with Estimator(fmi_version=fmi_version) as estimator:
         expected = estimator.run(STREAM.samples[: count - 1], STREAM.mag_count[: count - 1], STREAM.h)
-    simulated_q = np.column_stack([table[f"q[{i}]"] for i in range(1, 5)])
-    # Row 0 is the initial state; row k+1 follows the step that consumed sample k.
+    simulated_q = quaternions(table)
     np.testing.assert_allclose(simulated_q[1:], expected["q"], rtol=0, atol=1e-9)
     assert np.all(table["rejectedSamples"] == 0)
     assert np.ptp(simulated_q[:, 0]) > 0.1

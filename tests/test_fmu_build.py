@@ -15,6 +15,7 @@ from fmpy.validation import validate_fmu
 
 from fastrot import fmu
 from fastrot.estimator import Estimator
+from test_fmu_behaviour import FMPY
 from test_fmu_streams import tumbling_stream
 
 REPOSITORY = Path(__file__).resolve().parents[1]
@@ -122,8 +123,7 @@ def test_fmpy_compile_rebuilds_from_the_shipped_sources(fmi_version, tmp_path):
         for name in original.namelist():
             if not name.endswith(".so"):
                 stripped.writestr(name, original.read(name))
-    fmpy_command = [shutil.which("fmpy")] if shutil.which("fmpy") else [sys.executable, "-m", "fmpy"]
-    completed = subprocess.run([*fmpy_command, "compile", str(rebuilt)], capture_output=True, text=True,
+    completed = subprocess.run([*FMPY, "compile", str(rebuilt)], capture_output=True, text=True,
                                timeout=300, cwd=tmp_path)
     assert completed.returncode == 0, completed.stdout + completed.stderr
     with zipfile.ZipFile(rebuilt) as archive:

@@ -8,9 +8,6 @@ The streams are exact (rigid motion, perfect sensors), so the only errors are th
 from __future__ import annotations
 
 import math
-import shutil
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -19,7 +16,7 @@ from fastrot import fmu
 from fastrot.estimator import Estimator, ParameterError
 from fastrot.metrics import attitude_error_deg
 from seed_streams import STANDARD_GRAVITY, rotation_about
-from test_fmu_behaviour import write_input_csv
+from test_fmu_behaviour import fmpy_simulate, quaternions, write_input_csv
 
 H = 0.005  # 200 Hz
 FIELD_NED = np.array([20.0, 0.0, 44.0])
@@ -149,14 +146,8 @@ def test_fmpy_simulate_takes_the_gps_inputs(fmi_version, tmp_path):
     samples, mag_count, gps_count, _, _ = flat_spin()
     count = 800  # 4 s: the accelerometer is judged scattered after its first revolutions
     write_input_csv(tmp_path / "spin.csv", samples, {"magCount": mag_count, "gpsCount": gps_count}, H, count)
-    fmpy_command = [shutil.which("fmpy")] if shutil.which("fmpy") else [sys.executable, "-m", "fmpy"]
-    command = [*fmpy_command, "simulate", str(fmu.build(fmi_version)), "--input-file", str(tmp_path / "spin.csv"),
-               "--output-file", str(tmp_path / "out.csv"), "--step-size", repr(H), "--output-interval", repr(H),
-               "--stop-time", repr((count - 1) * H), "--output-variables", "q[1]", "q[2]", "q[3]", "q[4]"]
-    completed = subprocess.run(command, capture_output=True, text=True, timeout=120)
-    assert completed.returncode == 0, completed.stderr
-    table = np.genfromtxt(tmp_path / "out.csv", delimiter=",", names=True, deletechars="")
-    simulated = np.column_stack([table[f"q[{i}]"] for i in range(1, 5)])
+    simulated = quaternions(fmpy_simulate(fmu.build(fmi_version), tmp_path / "spin.csv", tmp_path / "out.csv", H,
+                                          count - 1, ["q[1]", "q[2]", "q[3]", "q[4]"]))
     with Estimator(fmi_version=fmi_version) as estimator:
         aided = estimator.run(samples[: count - 1], mag_count[: count - 1], H, gps_count[: count - 1])["q"]
     with Estimator({"gpsAiding": False}, fmi_version=fmi_version) as estimator:

@@ -1,10 +1,11 @@
-"""Cost of telemetry per IMU step: µs per `Telemetry.update` call and its share of a 200 Hz step.
+"""Cost of telemetry per IMU step: µs per step of `Telemetry.update` plus the batched packing.
 
-Runs 60 s of simulated time at 200 Hz (12 000 calls) through a tlog sink at the log-default rates,
-with two shadow estimators (AHRS2 and AHRS3 on), and reports the mean cost per call, the cost of a
-call with nothing due, and what one batch of messages costs; best of three repetitions, since other
-work on the machine only ever adds time. A live sink (udpout to a closed local port, pacing off by a
-huge speed factor) is measured the same way; its "no listener" warning is expected.
+Runs 60 s of simulated time at 200 Hz (12 000 steps) through a tlog sink at the log-default rates,
+with two shadow estimators (AHRS2 and AHRS3 on), and reports the mean cost per step (the calls and
+every batch they send, up to and including `close`), the cost of a call with nothing due, and the
+cost per message sent; best of three repetitions, since other work on the machine only ever adds
+time. A live sink (udpout to a closed local port, pacing off by a huge speed factor) is measured the
+same way; its "no listener" warning is expected.
 
     PYTHONPATH=. python benchmarks/bench_telemetry.py
 """
@@ -16,107 +17,105 @@ import socket
 import tempfile
 import time
 from pathlib import Path
-from types import SimpleNamespace
 
 import numpy as np
 
-from fastrot.plant import Truth
-from fastrot.telemetry import Telemetry, TlogSink, open_live_sink
+from fastrot.telemetry import ESTIMATE_ATTRIBUTES, Telemetry, TlogSink, open_live_sink
 
 IMU_RATE_HZ = 200.0
 STEP_BUDGET_US = 1e6 / IMU_RATE_HZ
 SIM_TIME_S = 60.0
+SHADOWS = ("dcm2010", "no_boost")
 
 
-def estimate_like(angle: float) -> SimpleNamespace:
-    c, s = math.cos(angle), math.sin(angle)
-    return SimpleNamespace(
-        q=np.array([math.cos(angle / 2), 0.0, 0.0, math.sin(angle / 2)]),
-        euler=np.array([0.01, -0.02, angle]),
-        dcm=np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]),
-        gyro_gain=np.array([1.0, 0.99, 0.95]),
-        gyro_drift=np.array([1e-3, -1e-3, 2e-3]),
-        feedback=np.array([0.01, 0.0, -0.02]),
-        spin_rate=8.7,
-        gain_boost=10.0,
-        error_roll_pitch=0.01,
-        error_yaw=0.1,
-        integrators_frozen=True,
-        calibrating=True,
-        rejected_samples=0,
-    )
+def yaw_rotations(angles: np.ndarray) -> np.ndarray:
+    c, s = np.cos(angles), np.sin(angles)
+    dcm = np.zeros((len(angles), 3, 3))
+    dcm[:, 0, 0], dcm[:, 0, 1], dcm[:, 1, 0], dcm[:, 1, 1], dcm[:, 2, 2] = c, -s, s, c, 1.0
+    return dcm
 
 
-def inputs():
-    """One set of per-step objects, updated in place as the co-simulation loop does."""
-    truth = Truth()
-    truth.velocity_ned[...] = (40.0, 5.0, 20.0)
-    truth.latitude, truth.longitude, truth.altitude = math.radians(47.4), math.radians(8.5), 800.0
-    sample = SimpleNamespace(
-        gyro=np.array([8.7, 0.1, 0.2]), accel=np.array([0.3, 0.1, -9.5]), mag=np.array([21.0, 1.5, 43.0]),
-        mag_count=0, airspeed=45.0,
-    )  # fmt: skip
-    estimate = estimate_like(0.3)
-    shadows = {"dcm2010": estimate_like(0.5), "no_boost": estimate_like(0.4)}
-    return truth, sample, estimate, shadows
+def recorded_columns(steps: int) -> dict[str, np.ndarray]:
+    """A run's columns (keys of docs/run-folder.md) for a body yawing at 500 deg/s."""
+    time_s = np.arange(steps) / IMU_RATE_HZ
+    angles = math.radians(500.0) * time_s
+    ones = np.ones(steps)
+    columns = {
+        "truth_dcm": yaw_rotations(angles), "truth_body_rate": np.outer(ones, [0.0, 0.0, 8.7]),
+        "truth_specific_force": np.outer(ones, [0.3, 0.1, -9.5]), "truth_velocity_ned": np.outer(ones, [40.0, 5.0, 20.0]),
+        "truth_position_ned": np.outer(time_s, [40.0, 5.0, 20.0]), "truth_latitude": math.radians(47.4) * ones,
+        "truth_longitude": math.radians(8.5) * ones, "truth_altitude": 800.0 - 20.0 * time_s,
+        "sensor_gyro": np.outer(ones, [0.1, 0.2, 8.7]), "sensor_accel": np.outer(ones, [0.3, 0.1, -9.5]),
+        "sensor_mag": np.outer(ones, [21.0, 1.5, 43.0]), "sensor_mag_count": np.arange(steps) // 50,
+        "sensor_airspeed": 45.0 * ones,
+        "control_aileron": ones, "control_elevator": 0.1 * ones, "control_rudder": 0.0 * ones,
+    }  # fmt: skip
+    for prefix, offset in (("est_", 0.0), *((f"shadow__{name}__", 0.1 * (i + 1)) for i, name in enumerate(SHADOWS))):
+        dcm = yaw_rotations(angles + offset)
+        half = 0.5 * (angles + offset)
+        estimate = {
+            "q": np.stack((np.cos(half), 0 * ones, 0 * ones, np.sin(half)), axis=-1), "dcm": dcm,
+            "euler": np.stack((0.01 * ones, -0.02 * ones, np.arctan2(dcm[:, 1, 0], dcm[:, 0, 0])), axis=-1),
+            "gyro_gain": np.outer(ones, [1.0, 0.99, 0.95]), "gyro_drift": np.outer(ones, [1e-3, -1e-3, 2e-3]),
+            "spin_rate": 8.7 * ones, "gain_boost": 10.0 * ones, "error_roll_pitch": 0.01 * ones,
+            "error_yaw": 0.1 * ones, "integrators_frozen": ones, "calibrating": ones, "rejected_samples": 0 * ones,
+        }  # fmt: skip
+        assert set(estimate) == set(ESTIMATE_ATTRIBUTES)
+        columns.update({prefix + name: values for name, values in estimate.items()})
+    return columns
 
 
-def time_calls(telemetry: Telemetry, steps: int) -> tuple[float, list[float]]:
-    """Total wall time of `steps` update calls, and the time of each call."""
-    truth, sample, estimate, shadows = inputs()
-    controls = np.array([1.0, 0.1, 0.0])
-    per_call = []
+class CountingSink:
+    """A sink that counts the messages it is handed on their way to the real one."""
+
+    def __init__(self, sink) -> None:
+        self.sink, self.sent = sink, 0
+        self.default_rates, self.wall_clock_heartbeat = sink.default_rates, sink.wall_clock_heartbeat
+
+    def send(self, messages, epoch_us) -> None:
+        self.sent += len(messages)
+        self.sink.send(messages, epoch_us)
+
+    def set_heartbeat(self, message, rate_hz=None) -> None:
+        self.sink.set_heartbeat(message, rate_hz)
+
+    def close(self) -> None:
+        self.sink.close()
+
+
+def time_steps(telemetry: Telemetry, columns: dict, steps: int) -> tuple[float, list[float]]:
+    """Wall time of `steps` update calls and `close`, and the time of each call."""
     clock = time.perf_counter
+    per_call = []
     start = clock()
+    telemetry.start(columns, SHADOWS)
     for step in range(steps):
-        time_s = step / IMU_RATE_HZ
-        truth.time = time_s
-        sample.mag_count = step // 50
         before = clock()
-        telemetry.update(time_s, truth, sample, estimate, shadows, controls, "roll")
+        telemetry.update(step / IMU_RATE_HZ, step, "roll")
         per_call.append(clock() - before)
+    telemetry.close()
     return clock() - start, per_call
-
-
-def counting_sends(sink):
-    """Wrap `sink.send` to count the messages handed to it."""
-    sink.sent = 0
-    send = sink.send
-
-    def counted(messages, time_s, unix_time_us):
-        sink.sent += len(messages)
-        send(messages, time_s, unix_time_us)
-
-    sink.send = counted
-    return sink
 
 
 def report(label: str, make_sink, repeats: int = 3) -> None:
     steps = int(SIM_TIME_S * IMU_RATE_HZ)
-    telemetry = Telemetry([make_sink()])
-    time_calls(telemetry, 400)  # warm-up: first-call setup, imports, caches
-    telemetry.close()
-    means, quiet, busy, per_message = [], [], [], []
+    columns = recorded_columns(steps)
+    time_steps(Telemetry([make_sink()]), columns, 400)  # warm-up: first-call setup, imports, caches
+    means, quiet, per_message = [], [], []
     for _ in range(repeats):
-        sink = counting_sends(make_sink())
-        telemetry = Telemetry([sink])
-        _, per_call = time_calls(telemetry, steps)
-        telemetry.close()
+        sink = CountingSink(make_sink())
+        total_s, per_call = time_steps(Telemetry([sink]), columns, steps)
         per_call_us = np.array(per_call) * 1e6
-        # a call that sends something costs tens of us; one that only compares costs well under 1 us
-        sent = per_call_us >= 3.0
-        means.append(per_call_us.mean())
-        quiet.append(np.median(per_call_us[~sent]))
-        busy.append(np.median(per_call_us[sent]))
-        per_message.append(per_call_us.sum() / sink.sent)
+        means.append(total_s * 1e6 / steps)
+        quiet.append(np.median(per_call_us))  # most calls have nothing due
+        per_message.append(total_s * 1e6 / sink.sent)
     best = int(np.argmin(means))
     all_means = ", ".join(f"{mean:.1f}" for mean in means)
-    print(f"{label}: {steps} update() calls ({SIM_TIME_S:.0f} s simulated at {IMU_RATE_HZ:.0f} Hz), "
+    print(f"{label}: {steps} steps ({SIM_TIME_S:.0f} s simulated at {IMU_RATE_HZ:.0f} Hz), "
           f"{sink.sent / SIM_TIME_S:.0f} messages/s; best of {repeats} (all: {all_means} us)")
     share = 100 * means[best] / STEP_BUDGET_US
-    print(f"  mean per call     {means[best]:8.2f} us = {share:.2f} % of a {STEP_BUDGET_US:.0f} us step")
-    print(f"  nothing due       {quiet[best]:8.2f} us (median)")
-    print(f"  a batch is due    {busy[best]:8.2f} us (median)")
+    print(f"  mean per step     {means[best]:8.2f} us = {share:.2f} % of a {STEP_BUDGET_US:.0f} us step")
+    print(f"  nothing due       {quiet[best]:8.2f} us (median call)")
     print(f"  per message sent  {per_message[best]:8.2f} us")
 
 

@@ -94,16 +94,21 @@ class Recorder:
             table[row] = source
         self.count = row + 1
 
-    def series(self) -> dict[str, np.ndarray]:
-        rows = self.count
-        out = {"time": self.time[:rows].copy(), "phase_index": self.phase_index[:rows].copy(),
-               "sensor_mag_count": self.mag_count[:rows].copy(), "sensor_gps_count": self.gps_count[:rows].copy()}
+    def columns(self, rows: int | None = None) -> dict[str, np.ndarray]:
+        """The named keys of docs/run-folder.md as views of the first `rows` rows (all of them by
+        default: rows still to be recorded show up as they are)."""
+        rows = self.rows if rows is None else rows
+        out = {"time": self.time[:rows], "phase_index": self.phase_index[:rows],
+               "sensor_mag_count": self.mag_count[:rows], "sensor_gps_count": self.gps_count[:rows]}
         for prefix, layout, _, table in self._channels:
             for name, start, shape in layout:
                 size = int(np.prod(shape)) if shape else 1
-                column = table[:rows, start : start + size]
-                out[f"{prefix}{name}"] = column.reshape((rows, *shape)).copy()
+                out[f"{prefix}{name}"] = table[:rows, start : start + size].reshape((rows, *shape))
         return out
+
+    def series(self) -> dict[str, np.ndarray]:
+        """The recorded rows, copied, by the named keys of docs/run-folder.md."""
+        return {key: column.copy() for key, column in self.columns(self.count).items()}
 
 
 def build_plant(scenario: Scenario) -> Plant:
@@ -159,7 +164,7 @@ def simulate(
 ) -> RunResult:
     """Fly `scenario` once; `fly_on` ("estimate" or "truth") overrides the scenario's choice.
 
-    `telemetry` (a fastrot.telemetry.Telemetry) gets every step; `progress(fraction)` is called now
+    `telemetry` (a fastrot.telemetry.Telemetry) reads the recorded columns and is told of every step; `progress(fraction)` is called now
     and then. Exceptions and Ctrl-C end the run with what was recorded so far.
     """
     from fastrot.controller import Controller
@@ -237,6 +242,8 @@ def simulate(
                 recorder.add("sensor_", SENSOR_LAYOUT, sample.values)
                 # every estimator reads the sample straight from the sensor model's buffer
                 sample_pointer = ctypes.c_void_p(sample.values.ctypes.data)
+                if telemetry is not None:
+                    telemetry.start(recorder.columns(), shadow_names)
             if k % controller_every == 0:
                 if not clock.advance(t, signal):
                     break
@@ -256,7 +263,7 @@ def simulate(
                 plant.set_controls(controls[0], controls[1], controls[2])
             recorder.record(t, clock.index, sample.mag_count, sample.gps_count)
             if telemetry is not None:
-                telemetry.update(t, truth, sample, estimator, shadows, controls, clock.phase.name)
+                telemetry.update(t, k, clock.phase.name)
             bank.step_buffer(sample_pointer, sample.mag_count, imu_dt, sample.gps_count)
             if progress is not None and k % 2000 == 0:
                 progress(k / max_steps)

@@ -1,30 +1,29 @@
 """MAVLink telemetry: a tlog in every run folder, and a live UDP stream for ground stations.
 
-The co-simulation loop calls one `Telemetry` object once per estimator (IMU) step:
+Telemetry reads the run's recorded time series, the same columns that go to timeseries.npz (keys
+of docs/run-folder.md), so a tlog, a live stream and a replay of a finished run folder all come
+from one code path:
 
     telemetry = Telemetry([TlogSink(run_dir / "telemetry.tlog"), open_live_sink(url, speed)])
-    telemetry.update(time_s, truth, sample, estimate, shadows, controls, phase_name)  # every IMU step
+    telemetry.start(columns, shadow_names)        # once, before the first step
+    telemetry.update(time_s, row, phase_name)     # every IMU step, after row `row` is recorded
     telemetry.close()
 
-`update` returns after two comparisons when no message is due, so calling it every step is cheap.
-Its arguments:
+`update` returns after two comparisons when no message is due, so calling it every step is cheap;
+otherwise it notes the row. The messages of the noted rows are built a batch at a time, each
+message type for all of its rows at once, from `required_columns(shadow_names)`: `truth_*` (the
+plant's truth), `sensor_*` (the sample the estimator got: gyro rad/s, accel m/s^2, mag uT,
+mag_count, airspeed m/s), `est_*` (the estimate: q (w, x, y, z), euler (roll, pitch, yaw), dcm,
+gyro_gain, gyro_drift (omega_I), spin_rate, gain_boost, error_roll_pitch, error_yaw,
+integrators_frozen, calibrating, rejected_samples), `control_*` (aileron, elevator, rudder in
+[-1, 1]) and, for the first two shadows, `shadow__<name>__{euler, gyro_gain, gain_boost}`.
 
-- `time_s`: simulated time, s, non-decreasing;
-- `truth`: `fastrot.plant.Truth`;
-- `sample`: the sensor sample, with `.gyro` (rad/s), `.accel` (m/s^2), `.mag` (uT), `.mag_count`,
-  `.airspeed` (m/s);
-- `estimate` and each value of `shadows` (a dict name -> estimate, possibly empty): attributes `q`
-  (w, x, y, z), `euler` (roll, pitch, yaw), `dcm`, `gyro_gain`, `gyro_drift` (omega_I), `feedback`
-  (omega_P), `spin_rate`, `gain_boost`, `error_roll_pitch`, `error_yaw`, `integrators_frozen`,
-  `calibrating`, `rejected_samples` (meanings in docs/run-folder.md);
-- `controls`: (aileron, elevator, rudder) in [-1, 1];
-- `phase_name`: the scenario phase being flown.
-
-Encoding is pymavlink's (MAVLink 2, ardupilotmega dialect), as system 1, component 1 (the
-autopilot component ground stations listen to), `MAV_TYPE_FIXED_WING`, `MAV_AUTOPILOT_GENERIC`.
+Messages are MAVLink 2 of the ardupilotmega dialect, packed by fastrot.mavlink from pymavlink's
+definitions (the bytes pymavlink would send), as system 1, component 1 (the autopilot component
+ground stations listen to), `MAV_TYPE_FIXED_WING`, `MAV_AUTOPILOT_GENERIC`.
 What goes where:
 
-- HEARTBEAT: armed and `MAV_STATE_ACTIVE` from the first `update` until `close`.
+- HEARTBEAT: armed and `MAV_STATE_ACTIVE` from `start` until `close`.
 - ATTITUDE, ATTITUDE_QUATERNION: the estimate; the rates are the gyro as the estimator corrects it,
   gyro_gain * gyro + omega_I.
 - SIM_STATE: the truth (quaternion, Euler angles, specific force, body rates, position, NED velocity).
@@ -59,9 +58,11 @@ the simulated time, in us with the low two bits clear (MAVProxy keeps the link n
 
 Sinks: `TlogSink(path)` and `LiveSink` (through `open_live_sink(url, speed)`, which the CLI's
 `--mavlink URL --speed X` calls). A sink has `default_rates`, `wall_clock_heartbeat`,
-`send(messages, time_s, unix_time_us)` and `close()` (plus `set_heartbeat` when it keeps its own
-heartbeat); `Telemetry` owns its sinks and closes them. `replay(run_dir, url, speed)` streams a
-finished run folder again through the same `update`.
+`send(messages, epoch_us)` (unframed `fastrot.mavlink.Messages` in send order; the sink numbers and
+frames them) and `close()` (plus `set_heartbeat` when it keeps its own heartbeat); `Telemetry` owns
+its sinks and closes them. A live sink gets each step's messages as soon as the step is noted; a
+tlog gets them every `Telemetry._BATCH_STEPS` noted steps and at `close`. `replay(run_dir, url,
+speed)` streams a finished run folder's timeseries.npz again through the same `Telemetry`.
 """
 
 from __future__ import annotations
@@ -69,7 +70,6 @@ from __future__ import annotations
 import logging
 import math
 import socket
-import struct
 import threading
 import time
 from pathlib import Path
@@ -79,7 +79,9 @@ import numpy as np
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from fastrot.plant import STANDARD_GRAVITY, TRUTH_LAYOUT, Truth
+from fastrot import mavlink as mavlink_frames
+from fastrot.metrics import euler_from_dcm
+from fastrot.plant import STANDARD_GRAVITY
 
 logger = logging.getLogger(__name__)
 
@@ -174,317 +176,344 @@ _MAG_FIELDS_UPDATED = (
 )
 
 
-def _floats(values) -> list:
-    """Python floats of a short vector or a matrix (as nested lists): one `tolist` is far cheaper
-    than indexing a NumPy array element by element."""
-    return np.asarray(values, dtype=float).tolist()
+def quaternion_from_dcm(dcm) -> np.ndarray:
+    """(w, x, y, z) with w >= 0 of body->NED rotation matrices (..., 3, 3) -> (..., 4), by
+    Shepperd's method: it divides by the largest of the four candidate components, so it stays
+    accurate for every attitude."""
+    r = np.asarray(dcm, dtype=float)
+    r00, r01, r02 = r[..., 0, 0], r[..., 0, 1], r[..., 0, 2]
+    r10, r11, r12 = r[..., 1, 0], r[..., 1, 1], r[..., 1, 2]
+    r20, r21, r22 = r[..., 2, 0], r[..., 2, 1], r[..., 2, 2]
+    trace = r00 + r11 + r22
+    largest = np.argmax(np.stack((trace, r00, r11, r22)), axis=0)
+    # 4 q_i^2 of the largest component (the others may be negative there and are not used)
+    diagonal = np.choose(largest, (1.0 + trace, 1.0 + r00 - r11 - r22, 1.0 - r00 + r11 - r22, 1.0 - r00 - r11 + r22))
+    s = 2.0 * np.sqrt(np.maximum(diagonal, 0.0))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        candidates = (
+            (0.25 * s, (r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s),
+            ((r21 - r12) / s, 0.25 * s, (r01 + r10) / s, (r02 + r20) / s),
+            ((r02 - r20) / s, (r01 + r10) / s, 0.25 * s, (r12 + r21) / s),
+            ((r10 - r01) / s, (r02 + r20) / s, (r12 + r21) / s, 0.25 * s),
+        )
+    q = np.stack([np.choose(largest, [candidate[i] for candidate in candidates]) for i in range(4)], axis=-1)
+    return np.where(q[..., :1] < 0.0, -q, q)
 
 
-def quaternion_from_dcm(dcm) -> tuple[float, float, float, float]:
-    """(w, x, y, z) with w >= 0 of a body->NED rotation matrix (Shepperd's method: it divides by
-    the largest of the four candidate components, so it stays accurate for every attitude)."""
-    r = _floats(dcm)
-    trace = r[0][0] + r[1][1] + r[2][2]
-    candidates = (trace, r[0][0], r[1][1], r[2][2])
-    largest = candidates.index(max(candidates))
-    if largest == 0:
-        s = 2.0 * math.sqrt(max(1.0 + trace, 0.0))
-        q = (0.25 * s, (r[2][1] - r[1][2]) / s, (r[0][2] - r[2][0]) / s, (r[1][0] - r[0][1]) / s)
-    elif largest == 1:
-        s = 2.0 * math.sqrt(max(1.0 + r[0][0] - r[1][1] - r[2][2], 0.0))
-        q = ((r[2][1] - r[1][2]) / s, 0.25 * s, (r[0][1] + r[1][0]) / s, (r[0][2] + r[2][0]) / s)
-    elif largest == 2:
-        s = 2.0 * math.sqrt(max(1.0 - r[0][0] + r[1][1] - r[2][2], 0.0))
-        q = ((r[0][2] - r[2][0]) / s, (r[0][1] + r[1][0]) / s, 0.25 * s, (r[1][2] + r[2][1]) / s)
-    else:
-        s = 2.0 * math.sqrt(max(1.0 - r[0][0] - r[1][1] + r[2][2], 0.0))
-        q = ((r[1][0] - r[0][1]) / s, (r[0][2] + r[2][0]) / s, (r[1][2] + r[2][1]) / s, 0.25 * s)
-    sign = -1.0 if q[0] < 0.0 else 1.0
-    return (sign * q[0], sign * q[1], sign * q[2], sign * q[3])
+def orthonormality_error(dcm) -> np.ndarray:
+    """max |R R^T - I| of matrices (..., 3, 3): 0 for an exact rotation."""
+    r = np.asarray(dcm, dtype=float)
+    return np.abs(r @ np.swapaxes(r, -1, -2) - np.eye(3)).max(axis=(-2, -1))
 
 
-def euler_of_one_dcm(dcm) -> tuple[float, float, float]:
-    """Roll, pitch, yaw (aerospace ZYX) of one rotation matrix: the formulas of
-    `fastrot.metrics.euler_from_dcm`, which is vectorised over time series and costs ~10 us a call on a
-    single matrix, too much for a message built 50 times a second."""
-    r = _floats(dcm)
-    return (
-        math.atan2(r[2][1], r[2][2]),
-        -math.asin(max(-1.0, min(1.0, r[2][0]))),
-        math.atan2(r[1][0], r[0][0]),
-    )
-
-
-def orthonormality_error(dcm) -> float:
-    """max |R R^T - I|: 0 for an exact rotation matrix."""
-    row_x, row_y, row_z = _floats(dcm)
-
-    def dot(a: list, b: list) -> float:
-        return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-
-    return max(
-        abs(dot(row_x, row_x) - 1.0), abs(dot(row_y, row_y) - 1.0), abs(dot(row_z, row_z) - 1.0),
-        abs(dot(row_x, row_y)), abs(dot(row_x, row_z)), abs(dot(row_y, row_z)),
-    )  # fmt: skip
-
-
-def _clamped_int(value: float, low: int, high: int) -> int:
-    """Round into an integer field's range; a NaN (a bad sensor reading) becomes 0 instead of an
+def _clamped_int(values, low: int, high: int) -> np.ndarray:
+    """Round into an integer field's range; NaN (a bad sensor reading) becomes 0 rather than an
     exception, since telemetry must never end a run."""
-    if value != value:
-        return 0
-    if value >= high:
-        return high
-    if value <= low:
-        return low
-    return int(round(value))
+    values = np.asarray(values, dtype=float)
+    rounded = np.clip(np.rint(np.nan_to_num(values, nan=0.0)), low, high)
+    return rounded.astype(np.int64)
 
 
-def _int16(value: float) -> int:
-    return _clamped_int(value, -32768, 32767)
+def _int16(values) -> np.ndarray:
+    return _clamped_int(values, -32768, 32767)
 
 
-def _int32(value: float) -> int:
-    return _clamped_int(value, -(2**31), 2**31 - 1)
+def _int32(values) -> np.ndarray:
+    return _clamped_int(values, -(2**31), 2**31 - 1)
 
 
-def _degrees_e7(angle_rad: float) -> int:
-    return _int32(math.degrees(angle_rad) * 1e7)
+def _degrees_e7(angles_rad) -> np.ndarray:
+    return _int32(np.degrees(angles_rad) * 1e7)
 
 
-def _centidegrees_0_360(angle_rad: float) -> int:
-    return _clamped_int(math.degrees(angle_rad) % 360.0 * 100.0, 0, 35999)
+def _centidegrees_0_360(angles_rad) -> np.ndarray:
+    return _clamped_int(np.mod(np.degrees(angles_rad), 360.0) * 100.0, 0, 35999)
 
 
-def _pwm_us(command: float) -> int:
-    return _clamped_int(1500.0 + 500.0 * command, 1000, 2000)
+def _pwm_us(commands) -> np.ndarray:
+    return _clamped_int(1500.0 + 500.0 * np.asarray(commands, dtype=float), 1000, 2000)
 
 
-class _MessageFactory:
-    """Turns one step's fastrot state into MAVLink message objects (unpacked: each sink packs them
-    with its own sequence numbers)."""
+def _message_class(name: str):
+    return mavlink.mavlink_map[getattr(mavlink, f"MAVLINK_MSG_ID_{name}")]
 
-    def __init__(self, epoch_unix_s: float) -> None:
-        self._encoder = mavlink.MAVLink(None, srcSystem=SYSTEM_ID, srcComponent=COMPONENT_ID)
-        self._epoch_us = int(round(epoch_unix_s * 1e6))
-        self._last_reported_rejections: int | None = None
-        self._last_reported_mag_count: int | None = None
-        self._last_imu_mag_count: int | None = None
-        self.builders = {
-            "HEARTBEAT": lambda: [self.heartbeat(armed=True)],
-            "SYS_STATUS": self._sys_status,
-            "SYSTEM_TIME": self._system_time,
-            "ATTITUDE": self._attitude,
-            "ATTITUDE_QUATERNION": self._attitude_quaternion,
-            "SIM_STATE": self._sim_state,
-            "AHRS": self._ahrs,
-            "AHRS2": self._ahrs2,
-            "AHRS3": self._ahrs3,
-            "NAMED_VALUE_FLOAT": self._named_values,
-            "GLOBAL_POSITION_INT": self._global_position_int,
-            "VFR_HUD": self._vfr_hud,
-            "GPS_RAW_INT": self._gps_raw_int,
-            "HIGHRES_IMU": self._highres_imu,
-            "SCALED_IMU": self._scaled_imu,
-            "RAW_IMU": self._raw_imu,
-            "SERVO_OUTPUT_RAW": self._servo_output_raw,
-        }
 
-    def set_time(self, time_s: float) -> None:
+#: the recorded columns telemetry reads (keys of docs/run-folder.md), besides each reported shadow's
+#: `shadow__<name>__<attribute>` for the attributes of _SHADOW_ATTRIBUTES
+SAMPLE_ATTRIBUTES = ("gyro", "accel", "mag", "mag_count", "airspeed")
+ESTIMATE_ATTRIBUTES = (
+    "q", "euler", "dcm", "gyro_gain", "gyro_drift", "spin_rate", "gain_boost",
+    "error_roll_pitch", "error_yaw", "integrators_frozen", "calibrating", "rejected_samples",
+)  # fmt: skip
+TRUTH_ATTRIBUTES = ("dcm", "body_rate", "specific_force", "velocity_ned", "position_ned", "latitude", "longitude", "altitude")
+CONTROL_NAMES = ("aileron", "elevator", "rudder")
+_SHADOW_ATTRIBUTES = ("euler", "gyro_gain", "gain_boost")  # what AHRS2 / AHRS3 carry
+_REPORTED_SHADOWS = 2
+
+
+def required_columns(shadow_names: Iterable[str]) -> list[str]:
+    """The recorded columns a run with these shadows must have for its telemetry."""
+    keys = [f"truth_{name}" for name in TRUTH_ATTRIBUTES] + [f"sensor_{name}" for name in SAMPLE_ATTRIBUTES]
+    keys += [f"est_{name}" for name in ESTIMATE_ATTRIBUTES] + [f"control_{name}" for name in CONTROL_NAMES]
+    for name in list(shadow_names)[:_REPORTED_SHADOWS]:
+        keys += [f"shadow__{name}__{attribute}" for attribute in _SHADOW_ATTRIBUTES]
+    return keys
+
+
+class _Steps:
+    """The recorded rows of the steps one batch of messages describes, column by column."""
+
+    def __init__(self, columns: Mapping[str, np.ndarray], rows: np.ndarray, time_s: np.ndarray,
+                 epoch_us: int, shadow_names: list[str]) -> None:
+        self.columns, self.rows, self.epoch_us, self.shadow_names = columns, rows, epoch_us, shadow_names
+        self.count = len(rows)
         self.time_s = time_s
-        self.time_boot_ms = int(time_s * 1000.0) & 0xFFFFFFFF
-        self.time_unix_us = self._epoch_us + int(round(time_s * 1e6))
+        self.time_boot_ms = (time_s * 1000.0).astype(np.int64) & 0xFFFFFFFF
+        self.time_unix_us = epoch_us + np.rint(time_s * 1e6).astype(np.int64)
 
-    def set_state(self, time_s, truth, sample, estimate, shadows, controls) -> None:
-        """The step the next built messages describe."""
-        self.set_time(time_s)
-        self.truth = truth
-        self.sample = sample
-        self.estimate = estimate
-        self.shadows = list(shadows.values()) if shadows else []
-        self.controls = controls
+    def take(self, indices: np.ndarray) -> "_Steps":
+        return _Steps(self.columns, self.rows[indices], self.time_s[indices], self.epoch_us, self.shadow_names)
 
-    def heartbeat(self, armed: bool) -> mavlink.MAVLink_heartbeat_message:
-        return self._encoder.heartbeat_encode(
-            mavlink.MAV_TYPE_FIXED_WING,
-            mavlink.MAV_AUTOPILOT_GENERIC,
-            mavlink.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0,
-            0,
-            mavlink.MAV_STATE_ACTIVE if armed else mavlink.MAV_STATE_STANDBY,
-        )
+    def __getitem__(self, key: str) -> np.ndarray:
+        """A recorded column on these steps, as float64 ("controls": the three surface commands)."""
+        if key == "controls":
+            return np.stack([self[f"control_{name}"] for name in CONTROL_NAMES], axis=-1)
+        return np.asarray(self.columns[key][self.rows], dtype=float)
 
-    def status_text(self, text: str) -> mavlink.MAVLink_statustext_message:
-        # STATUSTEXT holds 50 characters; longer text is cut rather than refused (it is a label)
-        return self._encoder.statustext_encode(mavlink.MAV_SEVERITY_INFO, text[:50].encode("ascii", "replace"))
+    def shadow(self, index: int, attribute: str) -> np.ndarray:
+        return self[f"shadow__{self.shadow_names[index]}__{attribute}"]
 
-    def _estimated_rates(self) -> list[float]:
-        gyro, gain = _floats(self.sample.gyro), _floats(self.estimate.gyro_gain)
-        drift = _floats(self.estimate.gyro_drift)
-        return [gyro[i] * gain[i] + drift[i] for i in range(3)]
+    def estimated_rates(self) -> np.ndarray:
+        """The gyro as the estimator corrects it: gyro_gain * gyro + omega_I."""
+        return self["sensor_gyro"] * self["est_gyro_gain"] + self["est_gyro_drift"]
 
-    def _sys_status(self):
-        rejections = int(self.estimate.rejected_samples)
-        mag_count = int(self.sample.mag_count)
-        healthy = _SENSORS
-        if self._last_reported_rejections is not None and rejections != self._last_reported_rejections:
-            healthy &= ~_INERTIAL_SENSORS
-        if self._last_reported_mag_count is not None and mag_count == self._last_reported_mag_count:
-            healthy &= ~mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG
-        if not math.isfinite(self.sample.airspeed):
-            healthy &= ~mavlink.MAV_SYS_STATUS_SENSOR_DIFFERENTIAL_PRESSURE
-        self._last_reported_rejections = rejections
-        self._last_reported_mag_count = mag_count
-        return [
-            self._encoder.sys_status_encode(
-                _SENSORS, _SENSORS, healthy, 0, _UINT16_UNKNOWN, -1, -1, 0, 0, 0, 0, 0, 0
-            )
-        ]
 
-    def _system_time(self):
-        return [self._encoder.system_time_encode(self.time_unix_us, self.time_boot_ms)]
+class _ReportState:
+    """What one sink's health flags compare with: the values of its previous report."""
 
-    def _attitude(self):
-        roll, pitch, yaw = _floats(self.estimate.euler)
-        return [self._encoder.attitude_encode(self.time_boot_ms, roll, pitch, yaw, *self._estimated_rates())]
+    def __init__(self) -> None:
+        self.rejections: float | None = None
+        self.mag_count: float | None = None
+        self.imu_mag_count: float | None = None
 
-    def _attitude_quaternion(self):
-        w, x, y, z = _floats(self.estimate.q)
-        return [
-            self._encoder.attitude_quaternion_encode(self.time_boot_ms, w, x, y, z, *self._estimated_rates())
-        ]
 
-    def _sim_state(self):
-        truth = self.truth
-        latitude, longitude = float(truth.latitude), float(truth.longitude)
-        return [
-            self._encoder.sim_state_encode(
-                *quaternion_from_dcm(truth.dcm), *euler_of_one_dcm(truth.dcm),
-                *_floats(truth.specific_force), *_floats(truth.body_rate),
-                math.degrees(latitude), math.degrees(longitude), float(truth.altitude),
-                0.0, 0.0,
-                *_floats(truth.velocity_ned),
-                _degrees_e7(latitude), _degrees_e7(longitude),
-            )
-        ]  # fmt: skip
+def _changed(values: np.ndarray, previous: float | None) -> np.ndarray:
+    """Whether each value differs from the one before it (the first from `previous`; no previous
+    value counts as a change)."""
+    before = np.concatenate(([np.nan if previous is None else previous], values[:-1]))
+    return values != before
 
-    def _ahrs(self):
-        estimate = self.estimate
-        return [
-            self._encoder.ahrs_encode(
-                *_floats(estimate.gyro_drift), 0.0, orthonormality_error(estimate.dcm),
-                float(estimate.error_roll_pitch), float(estimate.error_yaw),
-            )
-        ]  # fmt: skip
 
-    def _shadow_attitude(self, shadow):
-        roll, pitch, yaw = _floats(shadow.euler)
-        truth = self.truth
-        return roll, pitch, yaw, float(truth.altitude), _degrees_e7(truth.latitude), _degrees_e7(truth.longitude)
+def _heartbeat_fields(armed: bool) -> dict:
+    return {
+        "type": mavlink.MAV_TYPE_FIXED_WING, "autopilot": mavlink.MAV_AUTOPILOT_GENERIC,
+        "base_mode": mavlink.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0, "custom_mode": 0,
+        "system_status": mavlink.MAV_STATE_ACTIVE if armed else mavlink.MAV_STATE_STANDBY,
+        "mavlink_version": 3,  # what pymavlink's heartbeat_encode puts there
+    }  # fmt: skip
 
-    def _ahrs2(self):
-        if not self.shadows:
-            return []
-        return [self._encoder.ahrs2_encode(*self._shadow_attitude(self.shadows[0]))]
 
-    def _ahrs3(self):
-        if len(self.shadows) < 2:
-            return []
-        shadow = self.shadows[1]
-        return [
-            self._encoder.ahrs3_encode(*self._shadow_attitude(shadow), *_floats(shadow.gyro_gain), float(shadow.gain_boost))
-        ]
+def _sys_status(steps: _Steps, state: _ReportState) -> list:
+    rejections, mag_count = steps["est_rejected_samples"], steps["sensor_mag_count"]
+    health = np.full(steps.count, _SENSORS, dtype=np.int64)
+    rejected = _changed(rejections, state.rejections) & (state.rejections is not None or np.arange(steps.count) > 0)
+    health[rejected] &= ~_INERTIAL_SENSORS
+    mag_silent = ~_changed(mag_count, state.mag_count)
+    health[mag_silent] &= ~mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG
+    health[~np.isfinite(steps["sensor_airspeed"])] &= ~mavlink.MAV_SYS_STATUS_SENSOR_DIFFERENTIAL_PRESSURE
+    state.rejections, state.mag_count = rejections[-1], mag_count[-1]
+    return [{
+        "onboard_control_sensors_present": _SENSORS, "onboard_control_sensors_enabled": _SENSORS,
+        "onboard_control_sensors_health": health, "voltage_battery": _UINT16_UNKNOWN,
+        "current_battery": -1, "battery_remaining": -1,
+    }]  # fmt: skip
 
-    def _named_values(self):
-        messages = []
-        for name, attribute, axis in _NAMED_VALUE_FIELDS:
-            value = getattr(self.estimate, attribute)
-            if axis is not None:
-                value = value[axis]
-            messages.append(self._encoder.named_value_float_encode(self.time_boot_ms, name, float(value)))
-        return messages
 
-    def _global_position_int(self):
-        truth = self.truth
-        velocity = truth.velocity_ned
-        return [
-            self._encoder.global_position_int_encode(
-                self.time_boot_ms,
-                _degrees_e7(truth.latitude), _degrees_e7(truth.longitude),
-                _int32(truth.altitude * 1000.0), _int32(-truth.position_ned[2] * 1000.0),
-                _int16(velocity[0] * 100.0), _int16(velocity[1] * 100.0), _int16(velocity[2] * 100.0),
-                _centidegrees_0_360(self.estimate.euler[2]),
-            )
-        ]  # fmt: skip
+def _attitude(steps: _Steps, state) -> list:
+    euler, rates = steps["est_euler"], steps.estimated_rates()
+    return [{
+        "time_boot_ms": steps.time_boot_ms, "roll": euler[:, 0], "pitch": euler[:, 1], "yaw": euler[:, 2],
+        "rollspeed": rates[:, 0], "pitchspeed": rates[:, 1], "yawspeed": rates[:, 2],
+    }]  # fmt: skip
 
-    def _vfr_hud(self):
-        truth = self.truth
-        velocity = truth.velocity_ned
-        ground_speed = math.hypot(velocity[0], velocity[1])
-        heading_deg = _centidegrees_0_360(self.estimate.euler[2]) // 100
-        return [
-            self._encoder.vfr_hud_encode(
-                float(self.sample.airspeed), ground_speed, heading_deg, 0, float(truth.altitude), float(-velocity[2])
-            )
-        ]
 
-    def _gps_raw_int(self):
-        truth = self.truth
-        velocity = truth.velocity_ned
-        ground_speed = math.hypot(velocity[0], velocity[1])
-        # course over ground is undefined when standing still (the turntable): MAVLink's "unknown"
-        course = _centidegrees_0_360(math.atan2(velocity[1], velocity[0])) if ground_speed > 0.1 else _UINT16_UNKNOWN
-        return [
-            self._encoder.gps_raw_int_encode(
-                self.time_unix_us, mavlink.GPS_FIX_TYPE_3D_FIX,
-                _degrees_e7(truth.latitude), _degrees_e7(truth.longitude), _int32(truth.altitude * 1000.0),
-                _UINT16_UNKNOWN, _UINT16_UNKNOWN, _clamped_int(ground_speed * 100.0, 0, 65534), course, 255,
-            )
-        ]  # fmt: skip
+def _attitude_quaternion(steps: _Steps, state) -> list:
+    q, rates = steps["est_q"], steps.estimated_rates()
+    return [{
+        "time_boot_ms": steps.time_boot_ms, "q1": q[:, 0], "q2": q[:, 1], "q3": q[:, 2], "q4": q[:, 3],
+        "rollspeed": rates[:, 0], "pitchspeed": rates[:, 1], "yawspeed": rates[:, 2],
+    }]  # fmt: skip
 
-    def _highres_imu(self):
-        sample = self.sample
-        mag_count = int(sample.mag_count)
-        fields_updated = _IMU_FIELDS_UPDATED
-        # "updated since the previous HIGHRES_IMU built"; a sink at a lower rate than another one can
-        # miss a magnetometer flag, never see a false one
-        if mag_count != self._last_imu_mag_count:
-            fields_updated |= _MAG_FIELDS_UPDATED
-        self._last_imu_mag_count = mag_count
-        return [
-            self._encoder.highres_imu_encode(
-                self.time_unix_us,
-                *_floats(sample.accel),
-                *_floats(sample.gyro),
-                *(value / 100.0 for value in _floats(sample.mag)),  # uT -> gauss
-                0.0, 0.0, 0.0, 0.0, fields_updated,
-            )
-        ]  # fmt: skip
 
-    def _imu_fields(self, accel_scale: float, gyro_scale: float, mag_scale: float) -> list[int]:
-        sample = self.sample
-        return (
-            [_int16(value * accel_scale) for value in _floats(sample.accel)]
-            + [_int16(value * gyro_scale) for value in _floats(sample.gyro)]
-            + [_int16(value * mag_scale) for value in _floats(sample.mag)]
-        )
+def _sim_state(steps: _Steps, state) -> list:
+    dcm = steps["truth_dcm"]
+    q, euler = quaternion_from_dcm(dcm), euler_from_dcm(dcm)
+    force, rate, velocity = steps["truth_specific_force"], steps["truth_body_rate"], steps["truth_velocity_ned"]
+    latitude, longitude = steps["truth_latitude"], steps["truth_longitude"]
+    return [{
+        "q1": q[:, 0], "q2": q[:, 1], "q3": q[:, 2], "q4": q[:, 3],
+        "roll": euler[:, 0], "pitch": euler[:, 1], "yaw": euler[:, 2],
+        "xacc": force[:, 0], "yacc": force[:, 1], "zacc": force[:, 2],
+        "xgyro": rate[:, 0], "ygyro": rate[:, 1], "zgyro": rate[:, 2],
+        "lat": np.degrees(latitude), "lon": np.degrees(longitude), "alt": steps["truth_altitude"],
+        "vn": velocity[:, 0], "ve": velocity[:, 1], "vd": velocity[:, 2],
+        "lat_int": _degrees_e7(latitude), "lon_int": _degrees_e7(longitude),
+    }]  # fmt: skip
 
-    def _scaled_imu(self):
-        # mG, mrad/s, mgauss (1 uT = 10 mgauss)
-        fields = self._imu_fields(1000.0 / STANDARD_GRAVITY, 1000.0, 10.0)
-        return [self._encoder.scaled_imu_encode(self.time_boot_ms, *fields)]
 
-    def _raw_imu(self):
-        fields = self._imu_fields(ACCEL_COUNTS_PER_M_S2, GYRO_COUNTS_PER_RAD_S, MAG_COUNTS_PER_UT)
-        return [self._encoder.raw_imu_encode(self.time_unix_us, *fields)]
+def _ahrs(steps: _Steps, state) -> list:
+    drift = steps["est_gyro_drift"]
+    return [{
+        "omegaIx": drift[:, 0], "omegaIy": drift[:, 1], "omegaIz": drift[:, 2],
+        "renorm_val": orthonormality_error(steps["est_dcm"]),
+        "error_rp": steps["est_error_roll_pitch"], "error_yaw": steps["est_error_yaw"],
+    }]  # fmt: skip
 
-    def _servo_output_raw(self):
-        aileron, elevator, rudder = self.controls
-        time_us = int(self.time_s * 1e6) & 0xFFFFFFFF
-        return [
-            self._encoder.servo_output_raw_encode(
-                time_us, 0, _pwm_us(aileron), _pwm_us(elevator), 0, _pwm_us(rudder), 0, 0, 0, 0
-            )
-        ]
+
+def _shadow_attitude(steps: _Steps, index: int) -> dict:
+    """Shadow `index`'s attitude, with the true position."""
+    euler = steps.shadow(index, "euler")
+    return {
+        "roll": euler[:, 0], "pitch": euler[:, 1], "yaw": euler[:, 2], "altitude": steps["truth_altitude"],
+        "lat": _degrees_e7(steps["truth_latitude"]), "lng": _degrees_e7(steps["truth_longitude"]),
+    }
+
+
+def _ahrs2(steps: _Steps, state) -> list:
+    return [_shadow_attitude(steps, 0)] if steps.shadow_names else []
+
+
+def _ahrs3(steps: _Steps, state) -> list:
+    if len(steps.shadow_names) < 2:
+        return []
+    gains = steps.shadow(1, "gyro_gain")
+    return [{**_shadow_attitude(steps, 1), "v1": gains[:, 0], "v2": gains[:, 1], "v3": gains[:, 2],
+             "v4": steps.shadow(1, "gain_boost")}]
+
+
+def _named_values(steps: _Steps, state) -> list:
+    messages = []
+    for name, attribute, axis in _NAMED_VALUE_FIELDS:
+        values = steps[f"est_{attribute}"]
+        messages.append({"time_boot_ms": steps.time_boot_ms, "name": name,
+                         "value": values if axis is None else values[:, axis]})
+    return messages
+
+
+def _ground_speed(steps: _Steps) -> np.ndarray:
+    velocity = steps["truth_velocity_ned"]
+    return np.hypot(velocity[:, 0], velocity[:, 1])
+
+
+def _global_position_int(steps: _Steps, state) -> list:
+    velocity = steps["truth_velocity_ned"]
+    return [{
+        "time_boot_ms": steps.time_boot_ms,
+        "lat": _degrees_e7(steps["truth_latitude"]), "lon": _degrees_e7(steps["truth_longitude"]),
+        "alt": _int32(steps["truth_altitude"] * 1000.0), "relative_alt": _int32(-steps["truth_position_ned"][:, 2] * 1000.0),
+        "vx": _int16(velocity[:, 0] * 100.0), "vy": _int16(velocity[:, 1] * 100.0), "vz": _int16(velocity[:, 2] * 100.0),
+        "hdg": _centidegrees_0_360(steps["est_euler"][:, 2]),
+    }]  # fmt: skip
+
+
+def _vfr_hud(steps: _Steps, state) -> list:
+    return [{
+        "airspeed": steps["sensor_airspeed"], "groundspeed": _ground_speed(steps),
+        "heading": _centidegrees_0_360(steps["est_euler"][:, 2]) // 100,
+        "alt": steps["truth_altitude"], "climb": -steps["truth_velocity_ned"][:, 2],
+    }]  # fmt: skip
+
+
+def _gps_raw_int(steps: _Steps, state) -> list:
+    velocity, ground_speed = steps["truth_velocity_ned"], _ground_speed(steps)
+    # course over ground is undefined when standing still (the turntable): MAVLink's "unknown"
+    course = np.where(ground_speed > 0.1, _centidegrees_0_360(np.arctan2(velocity[:, 1], velocity[:, 0])), _UINT16_UNKNOWN)
+    return [{
+        "time_usec": steps.time_unix_us, "fix_type": mavlink.GPS_FIX_TYPE_3D_FIX,
+        "lat": _degrees_e7(steps["truth_latitude"]), "lon": _degrees_e7(steps["truth_longitude"]),
+        "alt": _int32(steps["truth_altitude"] * 1000.0), "eph": _UINT16_UNKNOWN, "epv": _UINT16_UNKNOWN,
+        "vel": _clamped_int(ground_speed * 100.0, 0, 65534), "cog": course, "satellites_visible": 255,
+    }]  # fmt: skip
+
+
+def _highres_imu(steps: _Steps, state: _ReportState) -> list:
+    mag_count = steps["sensor_mag_count"]
+    # "updated since the previous HIGHRES_IMU on this link"
+    fields_updated = np.where(_changed(mag_count, state.imu_mag_count), _IMU_FIELDS_UPDATED | _MAG_FIELDS_UPDATED,
+                              _IMU_FIELDS_UPDATED)
+    state.imu_mag_count = mag_count[-1]
+    accel, gyro, mag = steps["sensor_accel"], steps["sensor_gyro"], steps["sensor_mag"] / 100.0  # uT -> gauss
+    return [{
+        "time_usec": steps.time_unix_us, "xacc": accel[:, 0], "yacc": accel[:, 1], "zacc": accel[:, 2],
+        "xgyro": gyro[:, 0], "ygyro": gyro[:, 1], "zgyro": gyro[:, 2],
+        "xmag": mag[:, 0], "ymag": mag[:, 1], "zmag": mag[:, 2], "fields_updated": fields_updated,
+    }]  # fmt: skip
+
+
+def _imu_fields(steps: _Steps, accel_scale: float, gyro_scale: float, mag_scale: float) -> dict:
+    fields = {}
+    for prefix, column, scale in (("acc", "sensor_accel", accel_scale), ("gyro", "sensor_gyro", gyro_scale),
+                                  ("mag", "sensor_mag", mag_scale)):
+        values = _int16(steps[column] * scale)
+        for axis, letter in enumerate("xyz"):
+            fields[f"{letter}{prefix}"] = values[:, axis]
+    return fields
+
+
+def _scaled_imu(steps: _Steps, state) -> list:
+    # mG, mrad/s, mgauss (1 uT = 10 mgauss)
+    return [{"time_boot_ms": steps.time_boot_ms, **_imu_fields(steps, 1000.0 / STANDARD_GRAVITY, 1000.0, 10.0)}]
+
+
+def _raw_imu(steps: _Steps, state) -> list:
+    fields = _imu_fields(steps, ACCEL_COUNTS_PER_M_S2, GYRO_COUNTS_PER_RAD_S, MAG_COUNTS_PER_UT)
+    return [{"time_usec": steps.time_unix_us, **fields}]
+
+
+def _servo_output_raw(steps: _Steps, state) -> list:
+    pulses = _pwm_us(steps["controls"])
+    return [{
+        "time_usec": (steps.time_s * 1e6).astype(np.int64) & 0xFFFFFFFF,
+        "servo1_raw": pulses[:, 0], "servo2_raw": pulses[:, 1], "servo4_raw": pulses[:, 2],
+    }]  # fmt: skip
+
+
+#: per message: its builder, which returns the fields of each message it sends for every step
+#: (NAMED_VALUE_FLOAT sends several; AHRS2 and AHRS3 none without their shadow)
+_BUILDERS = {
+    "HEARTBEAT": lambda steps, state: [_heartbeat_fields(armed=True)],
+    "SYS_STATUS": _sys_status,
+    "SYSTEM_TIME": lambda steps, state: [{"time_unix_usec": steps.time_unix_us, "time_boot_ms": steps.time_boot_ms}],
+    "ATTITUDE": _attitude,
+    "ATTITUDE_QUATERNION": _attitude_quaternion,
+    "SIM_STATE": _sim_state,
+    "AHRS": _ahrs,
+    "AHRS2": _ahrs2,
+    "AHRS3": _ahrs3,
+    "NAMED_VALUE_FLOAT": _named_values,
+    "GLOBAL_POSITION_INT": _global_position_int,
+    "VFR_HUD": _vfr_hud,
+    "GPS_RAW_INT": _gps_raw_int,
+    "HIGHRES_IMU": _highres_imu,
+    "SCALED_IMU": _scaled_imu,
+    "RAW_IMU": _raw_imu,
+    "SERVO_OUTPUT_RAW": _servo_output_raw,
+}
+_CLASSES = {name: _message_class(name) for name in [*_BUILDERS, "STATUSTEXT"]}
+# sort keys within a step: its status texts first, then the scheduled messages in LOG_RATES order
+_SLOTS_PER_MESSAGE = 16
+_SLOTS_PER_STEP = _SLOTS_PER_MESSAGE * (len(_BUILDERS) + 1)
+
+
+def _status_text(text: str) -> dict:
+    # STATUSTEXT holds 50 characters; longer text is cut rather than refused (it is a label)
+    return {"severity": mavlink.MAV_SEVERITY_INFO, "text": text[:50].encode("ascii", "replace")}
+
+
+def _single(name: str, fields: dict, time_s: float) -> mavlink_frames.Messages:
+    """One message (heartbeats and the like), unframed."""
+    data, lengths = mavlink_frames.pack(_CLASSES[name], 1, fields)
+    return mavlink_frames.combine([(np.zeros(1, dtype=np.int64), _CLASSES[name], data, lengths, np.array([time_s]))])
 
 
 class _Schedule:
@@ -526,7 +555,15 @@ def _validated_rates(rates: Mapping[str, float] | None) -> dict[str, float]:
 
 
 class Telemetry:
-    """Sends the run's state to its sinks at each message's rate; see the module docstring."""
+    """Sends a run's recorded state to its sinks at each message's rate; see the module docstring.
+
+    `update` notes each step at which something is due; the messages of the noted steps are built
+    from the recorded columns and packed together (fastrot.mavlink), every `_BATCH_STEPS` noted
+    steps with only logs attached (a killed run loses at most that much of its tlog), at once with
+    a live sink, and at `close`.
+    """
+
+    _BATCH_STEPS = 250  # 5 s of simulated time at the 50 Hz log rates
 
     def __init__(
         self,
@@ -543,75 +580,128 @@ class Telemetry:
             for sink in self._sinks:  # Telemetry owns its sinks: don't leave a live sink's thread behind
                 sink.close()
             raise
-        self._factory = _MessageFactory(epoch_unix_s)
+        self._epoch_us = int(round(epoch_unix_s * 1e6))
         self._schedules = []
         for sink in self._sinks:
             sink_rates = {**sink.default_rates, **overrides}
             if sink.wall_clock_heartbeat:
-                sink.set_heartbeat(self._factory.heartbeat(armed=False), sink_rates.pop("HEARTBEAT"))
+                sink.set_heartbeat(_single("HEARTBEAT", _heartbeat_fields(armed=False), 0.0), sink_rates.pop("HEARTBEAT"))
             self._schedules.append(_Schedule(sink_rates))
+        self._report_states = [_ReportState() for _ in self._sinks]
+        self._batch_steps = 1 if any(sink.wall_clock_heartbeat for sink in self._sinks) else self._BATCH_STEPS
+        self._columns: Mapping[str, np.ndarray] | None = None
+        self._shadow_names: list[str] = []
+        self._new_batch()
         self._next_due_s = -math.inf
         self._phase_name: str | None = None
         self._latest_time_s = -math.inf
-        self._started = False
         self._closed = False
 
-    def update(self, time_s, truth, sample, estimate, shadows, controls, phase_name) -> None:
-        """Record one IMU step; sends whatever is due (see the module docstring for the arguments)."""
+    def start(self, columns: Mapping[str, np.ndarray], shadow_names: Iterable[str] = ()) -> None:
+        """The recorded columns `update`'s rows index (keys of docs/run-folder.md, `required_columns`),
+        and the run's shadow estimators in order (the first two are reported as AHRS2 and AHRS3).
+        A recorder may go on filling the columns: a row is read when its messages are built."""
+        names = [str(name) for name in shadow_names]
+        missing = [key for key in required_columns(names) if key not in columns]
+        if missing:
+            raise KeyError(f"telemetry: the recorded columns lack {', '.join(map(repr, missing))}")
+        if self._columns is not None:
+            raise RuntimeError("telemetry: start() called twice")
+        self._columns = columns
+        self._shadow_names = names[:_REPORTED_SHADOWS]
+        self._texts += [(0, order, f"{label} = shadow {name}") for order, (label, name) in
+                        enumerate(zip(("AHRS2", "AHRS3"), self._shadow_names))]
+        for sink in self._sinks:
+            if sink.wall_clock_heartbeat:
+                sink.set_heartbeat(_single("HEARTBEAT", _heartbeat_fields(armed=True), 0.0))
+
+    def update(self, time_s: float, row: int, phase_name: str) -> None:
+        """Step `row` of the columns, at simulated time `time_s` (non-decreasing), flown in `phase_name`."""
         if self._latest_time_s <= time_s < self._next_due_s and phase_name == self._phase_name:
             self._latest_time_s = time_s  # for the closing heartbeat's stamp
             return
         if self._closed:
             raise RuntimeError("telemetry: update() after close()")
+        if self._columns is None:
+            raise RuntimeError("telemetry: update() before start()")
         if not math.isfinite(time_s) or time_s < self._latest_time_s:
             raise ValueError(
                 f"telemetry: time_s must be finite and non-decreasing, got {time_s!r} after {self._latest_time_s!r}"
             )
         self._latest_time_s = time_s
-        factory = self._factory
-        factory.set_state(time_s, truth, sample, estimate, shadows, controls)
-        events = []
-        if not self._started:
-            self._started = True
-            for sink in self._sinks:
-                if sink.wall_clock_heartbeat:
-                    sink.set_heartbeat(factory.heartbeat(armed=True))
-            for label, name in zip(("AHRS2", "AHRS3"), shadows or {}):
-                events.append(factory.status_text(f"{label} = shadow {name}"))
         if phase_name != self._phase_name:
             self._phase_name = phase_name
-            events.append(factory.status_text(f"phase: {phase_name}"))
-        built: dict[str, list] = {}
-        for sink, schedule in zip(self._sinks, self._schedules):
-            messages = list(events)
-            for name in schedule.take_due(time_s):
-                if name not in built:
-                    built[name] = factory.builders[name]()
-                messages.extend(built[name])
-            if messages:
-                sink.send(messages, time_s, factory.time_unix_us)
+            step = len(self._rows)
+            self._texts.append((step, sum(noted == step for noted, _, _ in self._texts), f"phase: {phase_name}"))
+        self._rows.append(row)
+        self._times.append(time_s)
+        for due, schedule in zip(self._due, self._schedules):
+            due.append(schedule.take_due(time_s))
         earliest_s = min((schedule.earliest_s() for schedule in self._schedules), default=math.inf)
         self._next_due_s = earliest_s - _TIME_TOLERANCE_S
+        if len(self._rows) == self._batch_steps:
+            self._send()
+
+    def _new_batch(self) -> None:
+        self._rows: list[int] = []
+        self._times: list[float] = []
+        self._due: list[list[list[str]]] = [[] for _ in self._sinks]  # per sink, per noted step
+        self._texts: list[tuple[int, int, str]] = []  # (noted step, order, text)
+
+    def _messages(self, steps: _Steps, due: list[list[str]], state: _ReportState) -> mavlink_frames.Messages:
+        """One sink's messages of the noted steps, in send order: each step's texts, then the
+        messages due, in LOG_RATES order."""
+        parts = []
+        step_keys = np.arange(steps.count) * _SLOTS_PER_STEP
+        for step, order, text in self._texts:
+            data, lengths = mavlink_frames.pack(_CLASSES["STATUSTEXT"], 1, _status_text(text))
+            parts.append((step_keys[[step]] + order, _CLASSES["STATUSTEXT"], data, lengths, steps.time_s[[step]]))
+        for slot, (name, builder) in enumerate(_BUILDERS.items(), start=1):
+            chosen = np.flatnonzero([name in names for names in due])
+            if not len(chosen):
+                continue
+            for index, fields in enumerate(builder(steps.take(chosen), state)):
+                data, lengths = mavlink_frames.pack(_CLASSES[name], len(chosen), fields)
+                keys = step_keys[chosen] + slot * _SLOTS_PER_MESSAGE + index
+                parts.append((keys, _CLASSES[name], data, lengths, steps.time_s[chosen]))
+        return mavlink_frames.combine(parts)
+
+    def _send(self) -> None:
+        """Build, pack and send the messages of the noted steps; start a new batch."""
+        if self._rows:
+            steps = _Steps(self._columns, np.array(self._rows), np.array(self._times), self._epoch_us,
+                           self._shadow_names)
+            for sink, due, state in zip(self._sinks, self._due, self._report_states):
+                messages = self._messages(steps, due, state)
+                if len(messages):
+                    sink.send(messages, self._epoch_us)
+        self._new_batch()
 
     def close(self) -> None:
-        """Report the vehicle disarmed, then close every sink. Safe to call twice."""
+        """Send what is noted, report the vehicle disarmed, then close every sink. Safe to call twice."""
         if self._closed:
             return
         self._closed = True
-        last_time_s = max(self._latest_time_s, 0.0)
-        for sink in self._sinks:
-            if sink.wall_clock_heartbeat:
-                sink.set_heartbeat(self._factory.heartbeat(armed=False))
-            elif self._started:
-                self._factory.set_time(last_time_s)
-                sink.send([self._factory.heartbeat(armed=False)], last_time_s, self._factory.time_unix_us)
-            sink.close()
+        try:
+            self._send()
+        finally:
+            last_time_s = max(self._latest_time_s, 0.0)
+            for sink in self._sinks:
+                if sink.wall_clock_heartbeat:
+                    sink.set_heartbeat(_single("HEARTBEAT", _heartbeat_fields(armed=False), last_time_s))
+                elif self._columns is not None:
+                    sink.send(_single("HEARTBEAT", _heartbeat_fields(armed=False), last_time_s), self._epoch_us)
+                sink.close()
 
     def __enter__(self) -> "Telemetry":
         return self
 
     def __exit__(self, *exc_info) -> None:
         self.close()
+
+
+def _unix_us(messages: mavlink_frames.Messages, epoch_us: int) -> np.ndarray:
+    return epoch_us + np.rint(messages.times_s * 1e6).astype(np.int64)
 
 
 class TlogSink:
@@ -624,17 +714,14 @@ class TlogSink:
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         self._file = open(self.path, "wb")
-        self._stamp = b""
-        self._mav = mavlink.MAVLink(self, srcSystem=SYSTEM_ID, srcComponent=COMPONENT_ID)
+        self._sequence = 0
 
-    def write(self, packet: bytes) -> None:
-        """Called by pymavlink with each packed packet."""
-        self._file.write(self._stamp + packet)
-
-    def send(self, messages: list, time_s: float, unix_time_us: int) -> None:
-        self._stamp = struct.pack(">Q", unix_time_us & ~3)  # the low bits hold MAVProxy's link number
-        for message in messages:
-            self._mav.send(message)
+    def send(self, messages: mavlink_frames.Messages, epoch_us: int) -> None:
+        # the low two bits of the stamp hold MAVProxy's link number
+        stamps = _unix_us(messages, epoch_us) & ~3
+        data, _ = mavlink_frames.frame(messages, self._sequence, SYSTEM_ID, COMPONENT_ID, stamps_us=stamps)
+        self._sequence = (self._sequence + len(messages)) % 256
+        self._file.write(data)
         self._file.flush()
 
     def close(self) -> None:
@@ -676,7 +763,7 @@ class LiveSink:
                 self._connection.port.connect((socket.gethostbyname(host), int(port_text)))
         except OSError as error:
             raise OSError(f"live telemetry: cannot open {url}: {error}") from error
-        self._mav = mavlink.MAVLink(self, srcSystem=SYSTEM_ID, srcComponent=COMPONENT_ID)
+        self._sequence = 0
         self._lock = threading.Lock()
         self._wall_anchor_s: float | None = None
         self._sim_anchor_s = 0.0
@@ -692,15 +779,21 @@ class LiveSink:
         self._thread = threading.Thread(target=self._keep_alive, name=f"telemetry {url}", daemon=True)
         self._thread.start()
 
-    def set_heartbeat(self, message, rate_hz: float | None = None) -> None:
+    def set_heartbeat(self, message: mavlink_frames.Messages, rate_hz: float | None = None) -> None:
         """The heartbeat to repeat on wall time (sent at once, so a state change shows promptly)."""
         if rate_hz is not None:
             self._heartbeat_period_s = 1.0 / rate_hz
         self._heartbeat = message
         self._send_heartbeat()
 
-    def write(self, packet: bytes) -> None:
-        """Called by pymavlink with each packed packet (under `self._lock`)."""
+    def _write(self, messages: mavlink_frames.Messages) -> None:
+        """Number and send `messages`, one datagram per packet (under `self._lock`)."""
+        data, offsets = mavlink_frames.frame(messages, self._sequence, SYSTEM_ID, COMPONENT_ID)
+        self._sequence = (self._sequence + len(messages)) % 256
+        for start, end in zip(offsets[:-1].tolist(), offsets[1:].tolist()):
+            self._write_packet(data[start:end])
+
+    def _write_packet(self, packet: bytes) -> None:
         try:
             if self._listening:
                 self._connection.write(packet)  # pymavlink sends to every ground station heard from
@@ -709,11 +802,14 @@ class LiveSink:
         except OSError as error:
             self._note_failure(error)
 
-    def send(self, messages: list, time_s: float, unix_time_us: int) -> None:
-        self._pace(time_s)
-        with self._lock:
-            for message in messages:
-                self._mav.send(message)
+    def send(self, messages: mavlink_frames.Messages, epoch_us: int) -> None:
+        """Each step's messages when the wall clock reaches its (scaled) simulated time."""
+        times = messages.times_s
+        starts = np.flatnonzero(np.concatenate(([True], times[1:] != times[:-1])))
+        for start, end in zip(starts.tolist(), [*starts[1:].tolist(), len(times)]):
+            self._pace(float(times[start]))
+            with self._lock:
+                self._write(messages.select(slice(start, end)))
 
     def close(self) -> None:
         self._stop.set()
@@ -734,7 +830,7 @@ class LiveSink:
         if self._heartbeat is None:
             return  # Telemetry hands over the first one right after construction
         with self._lock:
-            self._mav.send(self._heartbeat)
+            self._write(self._heartbeat)
         now = time.monotonic()
         self._last_heartbeat_wall_s = now
         if (
@@ -789,32 +885,6 @@ def open_live_sink(url: str, speed: float = 1.0) -> LiveSink:
     return LiveSink(url, speed)
 
 
-class _RecordedRow:
-    """Attributes read from one row of recorded columns, so a replay feeds `update` the same
-    objects a live run does."""
-
-    def __init__(self, columns: Mapping[str, np.ndarray]) -> None:
-        self.columns = columns
-
-    def select(self, row: int) -> "_RecordedRow":
-        for attribute, column in self.columns.items():
-            setattr(self, attribute, column[row])
-        return self
-
-
-ESTIMATE_ATTRIBUTES = (
-    "q", "euler", "dcm", "gyro_gain", "gyro_drift", "feedback", "spin_rate", "gain_boost",
-    "error_roll_pitch", "error_yaw", "integrators_frozen", "calibrating", "rejected_samples",
-)  # fmt: skip
-SAMPLE_ATTRIBUTES = ("gyro", "accel", "mag", "mag_count", "airspeed")
-# the truth keys docs/run-folder.md promises; the others of TRUTH_LAYOUT are replayed when present
-TRUTH_ATTRIBUTES = (
-    "dcm", "body_rate", "specific_force", "velocity_ned", "position_ned",
-    "latitude", "longitude", "altitude", "airspeed", "alpha", "beta",
-)  # fmt: skip
-CONTROL_NAMES = ("aileron", "elevator", "rudder")
-
-
 def replay(
     run_dir: str | Path,
     url: str,
@@ -823,60 +893,32 @@ def replay(
     epoch_unix_s: float = DEFAULT_EPOCH_UNIX_S,
 ) -> int:
     """Stream a finished run folder's `timeseries.npz` live again (`fastrot replay RUN_DIR --mavlink URL`)
-    through the same `Telemetry.update` a run uses; returns the number of steps streamed."""
+    through the same `Telemetry` a run uses; returns the number of steps streamed."""
     path = Path(run_dir) / "timeseries.npz"
     if not path.is_file():
         raise FileNotFoundError(f"replay: {path} not found (is {run_dir} a run folder?)")
     with np.load(path, allow_pickle=False) as archive:
         recorded = {key: archive[key] for key in archive.files}
-
-    def column(key: str, per_step: bool = True) -> np.ndarray:
+    for key in ("time", "phase_names", "phase_index"):
         if key not in recorded:
             raise KeyError(f"replay: {path} has no {key!r} (format: docs/run-folder.md)")
-        values = recorded[key]
-        if per_step and len(values) != len(recorded["time"]):
-            raise ValueError(f"replay: {path}: {key!r} has {len(values)} rows, 'time' has {len(recorded['time'])}")
-        return values
-
-    times = column("time", per_step=False)
-    phase_names = [str(name) for name in column("phase_names", per_step=False)]
-    phase_index = column("phase_index")
-    truth_columns = {
-        name: column(f"truth_{name}")
-        for name, _, _ in TRUTH_LAYOUT
-        if name in TRUTH_ATTRIBUTES or f"truth_{name}" in recorded
-    }
-    truth_arrays = {name for name, _, shape in TRUTH_LAYOUT if shape}
-    sample = _RecordedRow({attribute: column(f"sensor_{attribute}") for attribute in SAMPLE_ATTRIBUTES})
-    estimate = _RecordedRow({attribute: column(f"est_{attribute}") for attribute in ESTIMATE_ATTRIBUTES})
+    times = recorded["time"]
     shadow_names = [str(name) for name in recorded.get("shadow_names", [])]
-    shadows = {
-        name: _RecordedRow({attribute: column(f"shadow__{name}__{attribute}") for attribute in ESTIMATE_ATTRIBUTES})
-        for name in shadow_names
-    }
-    controls = np.stack([column(f"control_{name}") for name in CONTROL_NAMES], axis=-1)
+    for key in ["phase_index", *required_columns(shadow_names)]:
+        if key not in recorded:
+            raise KeyError(f"replay: {path} has no {key!r} (format: docs/run-folder.md)")
+        if len(recorded[key]) != len(times):
+            raise ValueError(f"replay: {path}: {key!r} has {len(recorded[key])} rows, 'time' has {len(times)}")
+    phase_names = [str(name) for name in recorded["phase_names"]]
+    phase_index = recorded["phase_index"]
     if len(phase_index) and not (0 <= phase_index.min() and phase_index.max() < len(phase_names)):
         raise ValueError(f"replay: {path}: 'phase_index' points outside 'phase_names' ({len(phase_names)} names)")
 
-    truth = Truth()
     telemetry = Telemetry([open_live_sink(url, speed)], rates=rates, epoch_unix_s=epoch_unix_s)
     try:
-        for row, time_s in enumerate(times):
-            for name, values in truth_columns.items():
-                if name in truth_arrays:
-                    getattr(truth, name)[...] = values[row]  # Truth's arrays are views into one buffer
-                else:
-                    setattr(truth, name, values[row])
-            truth.time = float(time_s)
-            telemetry.update(
-                float(time_s),
-                truth,
-                sample.select(row),
-                estimate.select(row),
-                {name: shadow.select(row) for name, shadow in shadows.items()},
-                tuple(float(value) for value in controls[row]),
-                phase_names[int(phase_index[row])],
-            )
+        telemetry.start(recorded, shadow_names)
+        for row, time_s in enumerate(times.tolist()):
+            telemetry.update(time_s, row, phase_names[int(phase_index[row])])
     finally:
         telemetry.close()
     return len(times)

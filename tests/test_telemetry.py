@@ -32,7 +32,6 @@ from fastrot.telemetry import (
     LiveSink,
     Telemetry,
     TlogSink,
-    euler_of_one_dcm,
     open_live_sink,
     orthonormality_error,
     quaternion_from_dcm,
@@ -126,14 +125,41 @@ def free_udp_port() -> int:
         return probe.getsockname()[1]
 
 
+def synthetic_columns(steps: int, shadow_names=tuple(SHADOW_OFFSETS_DEG)) -> tuple[dict, list]:
+    """The recorded columns (keys of docs/run-folder.md) of synthetic steps 0 .. steps-1, and the steps."""
+    rows = [synthetic_step(step, shadow_names) for step in range(steps)]
+    series = {
+        "time": np.array([row[0] for row in rows]),
+        "phase_names": np.array(["glide", "roll"]),
+        "phase_index": np.array([0 if row[6] == "glide" else 1 for row in rows]),
+        "shadow_names": np.array(shadow_names, dtype=str),
+    }
+    for attribute in ("dcm", "body_rate", "specific_force", "velocity_ned", "position_ned",
+                      "latitude", "longitude", "altitude", "airspeed", "alpha", "beta"):  # fmt: skip
+        series[f"truth_{attribute}"] = np.array([np.copy(getattr(row[1], attribute)) for row in rows])
+    for attribute in ("gyro", "accel", "mag", "mag_count", "airspeed"):
+        series[f"sensor_{attribute}"] = np.array([getattr(row[2], attribute) for row in rows])
+    for index, name in enumerate(("aileron", "elevator", "rudder")):
+        series[f"control_{name}"] = np.array([row[5][index] for row in rows])
+    for attribute in vars(rows[0][3]):
+        series[f"est_{attribute}"] = np.array([getattr(row[3], attribute) for row in rows])
+        for name in shadow_names:
+            series[f"shadow__{name}__{attribute}"] = np.array([getattr(row[4][name], attribute) for row in rows])
+    return series, rows
+
+
+def feed(telemetry: Telemetry, series: dict) -> None:
+    """Start `telemetry` on the columns and tell it of every row, in order."""
+    telemetry.start(series, [str(name) for name in series["shadow_names"]])
+    for row, time_s in enumerate(series["time"].tolist()):
+        telemetry.update(time_s, row, str(series["phase_names"][series["phase_index"][row]]))
+
+
 def run_steps(telemetry: Telemetry, steps: int) -> dict[int, tuple]:
     """Feed `steps` synthetic steps; returns them keyed by time in ms (how MAVLink stamps them)."""
-    fed = {}
-    for step in range(steps):
-        arguments = synthetic_step(step)
-        fed[round(arguments[0] * 1000)] = arguments
-        telemetry.update(*arguments)
-    return fed
+    series, rows = synthetic_columns(steps)
+    feed(telemetry, series)
+    return {round(row[0] * 1000): row for row in rows}
 
 
 def mavlogdump_json(path: Path) -> list[dict]:
@@ -345,10 +371,12 @@ def test_mavproxy_detects_the_vehicle(tmp_path, our_end, mavproxy_end):
     reader = threading.Thread(target=read_output, daemon=True)
     reader.start()
     telemetry = Telemetry([open_live_sink(f"{our_end}:127.0.0.1:{port}", speed=1.0)])
+    series, _ = synthetic_columns(400)
+    telemetry.start(series, list(SHADOW_OFFSETS_DEG))
     try:
         step, deadline = 0, time.monotonic() + 60.0
         while not detected.is_set() and time.monotonic() < deadline and mavproxy.poll() is None:
-            telemetry.update(*synthetic_step(step))
+            telemetry.update(step / IMU_RATE_HZ, step % 400, "roll")
             step += 1
     finally:
         telemetry.close()
@@ -385,11 +413,15 @@ def test_udpin_without_ground_station_warns_once(caplog, monkeypatch):
 def write_until_killed(path: str) -> None:
     """Child process of the interruption test: stream a tlog without end, say when data is on disk."""
     telemetry = Telemetry([TlogSink(path)], epoch_unix_s=EPOCH_UNIX_S)
+    series, _ = synthetic_columns(400)
+    telemetry.start(series, list(SHADOW_OFFSETS_DEG))
     step = 0
     while True:
-        telemetry.update(*synthetic_step(step))
-        if step == 400:
+        telemetry.update(step / IMU_RATE_HZ, step % 400, "roll")
+        if step == 2000:  # past two batches (250 noted steps each, 1000 IMU steps at 50 Hz)
             print("written", flush=True)
+        if step >= 2000:
+            time.sleep(0.001)  # go on writing, at a pace that keeps the file small for mavlogdump
         step += 1
 
 
@@ -415,25 +447,7 @@ def test_an_interrupted_run_leaves_a_readable_tlog(tmp_path):
 
 def write_run_folder(run_dir: Path, steps: int, shadow_names: tuple[str, ...]) -> dict[str, np.ndarray]:
     """A small timeseries.npz in the format of docs/run-folder.md, from the synthetic steps."""
-    rows = [synthetic_step(step, shadow_names) for step in range(steps)]
-    series = {
-        "time": np.array([row[0] for row in rows]),
-        "phase_names": np.array(["glide", "roll"]),
-        "phase_index": np.array([0 if row[6] == "glide" else 1 for row in rows]),
-        "shadow_names": np.array(shadow_names, dtype=str),
-    }
-    for attribute in ("dcm", "body_rate", "specific_force", "velocity_ned", "position_ned",
-                      "latitude", "longitude", "altitude", "airspeed", "alpha", "beta"):  # fmt: skip
-        series[f"truth_{attribute}"] = np.array([np.copy(getattr(row[1], attribute)) for row in rows])
-    for attribute in ("gyro", "accel", "mag", "mag_count", "airspeed"):
-        series[f"sensor_{attribute}"] = np.array([getattr(row[2], attribute) for row in rows])
-    for index, name in enumerate(("aileron", "elevator", "rudder")):
-        series[f"control_{name}"] = np.array([row[5][index] for row in rows])
-    estimate_attributes = [name for name in vars(rows[0][3])]
-    for attribute in estimate_attributes:
-        series[f"est_{attribute}"] = np.array([getattr(row[3], attribute) for row in rows])
-        for name in shadow_names:
-            series[f"shadow__{name}__{attribute}"] = np.array([getattr(row[4][name], attribute) for row in rows])
+    series, _ = synthetic_columns(steps, shadow_names)
     run_dir.mkdir(parents=True, exist_ok=True)
     np.savez(run_dir / "timeseries.npz", **series)
     return series
@@ -522,22 +536,32 @@ def test_bad_speed_is_refused():
 
 def test_time_going_backwards_is_refused(tmp_path):
     telemetry = Telemetry([TlogSink(tmp_path / "x.tlog")])
-    telemetry.update(*synthetic_step(10))
+    series, _ = synthetic_columns(20)
+    telemetry.start(series, list(SHADOW_OFFSETS_DEG))
+    telemetry.update(0.05, 10, "glide")
     with pytest.raises(ValueError, match="non-decreasing"):
-        telemetry.update(*synthetic_step(2))
+        telemetry.update(0.01, 2, "glide")
+    telemetry.close()
+
+
+def test_missing_columns_are_named(tmp_path):
+    telemetry = Telemetry([TlogSink(tmp_path / "x.tlog")])
+    series, _ = synthetic_columns(5)
+    del series["est_q"], series["shadow__no_boost__gyro_gain"]
+    with pytest.raises(KeyError, match="'est_q', 'shadow__no_boost__gyro_gain'"):
+        telemetry.start(series, list(SHADOW_OFFSETS_DEG))
+    with pytest.raises(RuntimeError, match="before start"):
+        telemetry.update(0.0, 0, "glide")
     telemetry.close()
 
 
 def test_sys_status_health_follows_the_sensors(tmp_path):
     path = tmp_path / "telemetry.tlog"
     telemetry = Telemetry([TlogSink(path)], epoch_unix_s=EPOCH_UNIX_S)
-    for step in range(801):  # SYS_STATUS at 0, 1, 2, 3, 4 s
-        arguments = list(synthetic_step(step))
-        if step >= 300:
-            arguments[2].mag_count = 6  # the magnetometer stops delivering after 1.5 s
-        if step >= 700:
-            arguments[3].rejected_samples = 1  # a rejected sample at 3.5 s
-        telemetry.update(*arguments)
+    series, _ = synthetic_columns(801)  # SYS_STATUS at 0, 1, 2, 3, 4 s
+    series["sensor_mag_count"][300:] = 6  # the magnetometer stops delivering after 1.5 s
+    series["est_rejected_samples"][700:] = 1  # a rejected sample at 3.5 s
+    feed(telemetry, series)
     telemetry.close()
     log = mavutil.mavlink_connection(str(path), dialect="ardupilotmega")
     health = []
@@ -628,13 +652,13 @@ def test_flight_and_sensor_messages_carry_the_inputs_in_their_units(tmp_path):
     assert [servos.servo1_raw, servos.servo2_raw, servos.servo4_raw] == [round(1500 + 500 * c) for c in controls]
 
 
-def test_scalar_rotation_helpers_agree_with_the_vectorised_metrics():
+def test_orthonormality_error_measures_how_far_a_matrix_is_from_a_rotation():
     generator = np.random.default_rng(11)
-    for axis, angle in zip(generator.normal(size=(100, 3)), generator.uniform(-math.pi, math.pi, 100)):
-        dcm = rotation(axis / np.linalg.norm(axis), angle)
-        np.testing.assert_allclose(euler_of_one_dcm(dcm), euler_from_dcm(dcm), atol=1e-12)
-        assert orthonormality_error(dcm) < 1e-14
-        assert orthonormality_error(dcm * 1.001) == pytest.approx(1.001**2 - 1.0, rel=1e-9)
+    matrices = np.array([rotation(axis / np.linalg.norm(axis), angle)
+                         for axis, angle in zip(generator.normal(size=(100, 3)), generator.uniform(-math.pi, math.pi, 100))])
+    assert orthonormality_error(matrices).shape == (100,)
+    assert np.all(orthonormality_error(matrices) < 1e-14)
+    np.testing.assert_allclose(orthonormality_error(matrices * 1.001), 1.001**2 - 1.0, rtol=1e-9)
 
 
 def test_the_same_run_gives_the_same_tlog(tmp_path):

@@ -174,8 +174,20 @@ def build_bank() -> Path:
         built = Path(staging) / library.name
         command = [*compiler, *COMPILE_FLAGS, f"-I{_fmi_header_directory()}", str(source), "-o", str(built)]
         _run_compiler(command, "the estimator bank")
-        os.replace(built, library)  # atomic, as for the FMU
+        _publish(built, library)
     return library
+
+
+def _publish(built: Path, target: Path) -> None:
+    """Put a finished build at `target` unless a parallel builder got there first. Builds of one key
+    are the same, and a process that has loaded the first one must never see it replaced: fmpy
+    would unpack the new file for its next instance, and EstimatorBank refuses instances of two
+    binaries (two `fastrot run` started together after a source change did exactly that). A hard
+    link is created atomically or not at all."""
+    try:
+        os.link(built, target)
+    except FileExistsError:
+        pass
 
 
 def _build_into(target: Path, fmi_version: int, compiler: list[str], source_paths: list[Path], generator) -> None:
@@ -204,4 +216,4 @@ def _build_into(target: Path, fmi_version: int, compiler: list[str], source_path
             for path in sorted(staging.rglob("*")):
                 if path.is_file() and path != packed:
                     archive.write(path, path.relative_to(staging).as_posix())
-        os.replace(packed, target)  # atomic: parallel builders never see a half-written FMU
+        _publish(packed, target)  # parallel builders never see a half-written FMU

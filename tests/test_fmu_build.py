@@ -75,6 +75,18 @@ def test_build_is_cached_and_rebuilt_when_a_source_or_the_table_changes(tmp_path
         assert "0.5" in archive.read("sources/fmu_variables.h").decode().split('"magLatency"')[1].split("}")[0]
 
 
+def test_a_parallel_build_never_replaces_the_cached_fmu(tmp_path, monkeypatch):
+    monkeypatch.setenv("FASTROT_CACHE_DIR", str(tmp_path / "cache"))
+    core, glue = copy_sources(tmp_path / "src")
+    monkeypatch.setattr(fmu, "_source_directories", lambda: (core, glue))
+    first = fmu.build(2)
+    inode = first.stat().st_ino
+    # a second builder that started before the first one finished, and finishes now
+    monkeypatch.setattr(Path, "is_file", lambda self: False if self == first else os.path.isfile(self))
+    assert fmu.build(2) == first
+    assert first.stat().st_ino == inode and sorted(p.name for p in first.parent.iterdir()) == [first.name]
+
+
 def test_build_output_path_and_directory(tmp_path):
     file_target = fmu.build(3, output=tmp_path / "out" / "estimator3.fmu")
     assert file_target == tmp_path / "out" / "estimator3.fmu" and file_target.is_file()

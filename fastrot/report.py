@@ -179,10 +179,20 @@ def mark_phases(axes, spans: list[tuple[str, float, float]], label: bool) -> Non
             )
 
 
+# Margins of the stacked time plots, in inches: fixed, because matplotlib's constrained layout
+# measured every tick label of every axes and took half of the report's time (0.77 of 1.5 s
+# for the flagship's ten-row integrator figure, 0.34 s without).
+LEFT_IN, RIGHT_IN, TOP_IN, BOTTOM_IN, GAP_IN = 0.85, 0.2, 0.45, 0.55, 0.45
+
+
 def new_figure(rows: int, height_per_row: float = 2.4) -> tuple[Figure, list]:
-    figure = Figure(figsize=(10, 0.8 + height_per_row * rows), dpi=100, layout="constrained")
+    width, height = 10.0, 0.8 + height_per_row * rows
+    figure = Figure(figsize=(width, height), dpi=100)
     FigureCanvasAgg(figure)
     axes = figure.subplots(rows, 1, sharex=True, squeeze=False)[:, 0]
+    panel = (height - TOP_IN - BOTTOM_IN - GAP_IN * (rows - 1)) / rows
+    figure.subplots_adjust(left=LEFT_IN / width, right=1.0 - RIGHT_IN / width, top=1.0 - TOP_IN / height,
+                           bottom=BOTTOM_IN / height, hspace=GAP_IN / panel)
     return figure, list(axes)
 
 

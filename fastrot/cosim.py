@@ -107,8 +107,9 @@ class Recorder:
         return out
 
     def series(self) -> dict[str, np.ndarray]:
-        """The recorded rows, copied, by the named keys of docs/run-folder.md."""
-        return {key: column.copy() for key, column in self.columns(self.count).items()}
+        """The recorded rows by the named keys of docs/run-folder.md, as views of the tables
+        (copying the flagship's 55 MB took about 40 ms of its run)."""
+        return self.columns(self.count)
 
 
 def build_plant(scenario: Scenario) -> Plant:

@@ -60,9 +60,10 @@ Sinks: `TlogSink(path)` and `LiveSink` (through `open_live_sink(url, speed)`, wh
 `--mavlink URL --speed X` calls). A sink has `default_rates`, `wall_clock_heartbeat`,
 `send(messages, epoch_us)` (unframed `fastrot.mavlink.Messages` in send order; the sink numbers and
 frames them) and `close()` (plus `set_heartbeat` when it keeps its own heartbeat); `Telemetry` owns
-its sinks and closes them. A live sink gets each step's messages as soon as the step is noted; a
-tlog gets them every `Telemetry._BATCH_STEPS` noted steps and at `close`. `replay(run_dir, url,
-speed)` streams a finished run folder's timeseries.npz again through the same `Telemetry`.
+its sinks and closes them. Messages are built a batch of noted steps at a time, per sink: a live
+sink's batches span LIVE_BATCH_S of simulated time (it then sends each step's messages when the
+wall clock reaches it), a log's hold LOG_BATCH_STEPS noted steps; the last batch goes at `close`. `replay(run_dir, url, speed)` streams a finished run folder's
+timeseries.npz again through the same `Telemetry`.
 """
 
 from __future__ import annotations
@@ -554,16 +555,79 @@ def _validated_rates(rates: Mapping[str, float] | None) -> dict[str, float]:
     return checked
 
 
+LOG_BATCH_STEPS = 250  # 5 s of simulated time at the 50 Hz log rates
+# A live stream is computed this far ahead of what it shows (the sink paces each step). Built a
+# step at a time, the flagship's live stream and tlog cost 4.1 s (the tlog alone 0.7 s), which
+# capped a live run at 19x real time.
+LIVE_BATCH_S = 0.25
+
+
+class _Link:
+    """One sink, its messages' schedule, and the noted steps it has not been sent yet."""
+
+    def __init__(self, sink, rates: Mapping[str, float]) -> None:
+        self.sink = sink
+        self.schedule = _Schedule(rates)
+        self.state = _ReportState()
+        self._clear()
+
+    def _clear(self) -> None:
+        self.rows: list[int] = []
+        self.times: list[float] = []
+        self.due: list[list[str]] = []  # per noted step
+        self.texts: list[tuple[int, int, str]] = []  # (noted step, order within it, text)
+
+    def note(self, row: int, time_s: float, texts: list[str]) -> None:
+        """Keep step `row` if a message is due on this link then, or a text is to go out."""
+        due = self.schedule.take_due(time_s)
+        if not due and not texts:
+            return
+        step = len(self.rows)
+        self.rows.append(row)
+        self.times.append(time_s)
+        self.due.append(due)
+        self.texts += [(step, order, text) for order, text in enumerate(texts)]
+
+    def batch_is_full(self) -> bool:
+        if not self.rows:
+            return False
+        if self.sink.wall_clock_heartbeat:
+            return self.times[-1] - self.times[0] >= LIVE_BATCH_S - _TIME_TOLERANCE_S
+        return len(self.rows) >= LOG_BATCH_STEPS
+
+    def send(self, columns: Mapping[str, np.ndarray], epoch_us: int, shadow_names: list[str]) -> None:
+        """Build, pack and send the noted steps' messages: each step's texts, then the messages due,
+        in LOG_RATES order."""
+        if not self.rows:
+            return
+        steps = _Steps(columns, np.array(self.rows), np.array(self.times), epoch_us, shadow_names)
+        parts = []
+        step_keys = np.arange(steps.count) * _SLOTS_PER_STEP
+        for step, order, text in self.texts:
+            data, lengths = mavlink_frames.pack(_CLASSES["STATUSTEXT"], 1, _status_text(text))
+            parts.append((step_keys[[step]] + order, _CLASSES["STATUSTEXT"], data, lengths, steps.time_s[[step]]))
+        for slot, (name, builder) in enumerate(_BUILDERS.items(), start=1):
+            chosen = np.flatnonzero([name in names for names in self.due])
+            if not len(chosen):
+                continue
+            for index, fields in enumerate(builder(steps.take(chosen), self.state)):
+                data, lengths = mavlink_frames.pack(_CLASSES[name], len(chosen), fields)
+                keys = step_keys[chosen] + slot * _SLOTS_PER_MESSAGE + index
+                parts.append((keys, _CLASSES[name], data, lengths, steps.time_s[chosen]))
+        self._clear()
+        messages = mavlink_frames.combine(parts)
+        if len(messages):
+            self.sink.send(messages, epoch_us)
+
+
 class Telemetry:
     """Sends a run's recorded state to its sinks at each message's rate; see the module docstring.
 
-    `update` notes each step at which something is due; the messages of the noted steps are built
-    from the recorded columns and packed together (fastrot.mavlink), every `_BATCH_STEPS` noted
-    steps with only logs attached (a killed run loses at most that much of its tlog), at once with
-    a live sink, and at `close`.
+    `update` notes, per sink, each step at which something is due; the messages of the noted steps
+    are built from the recorded columns and packed together (fastrot.mavlink): for a log every
+    LOG_BATCH_STEPS noted steps (a killed run loses at most that much of its tlog), for a live sink
+    every LIVE_BATCH_S of simulated time, and the rest at `close`.
     """
-
-    _BATCH_STEPS = 250  # 5 s of simulated time at the 50 Hz log rates
 
     def __init__(
         self,
@@ -581,17 +645,15 @@ class Telemetry:
                 sink.close()
             raise
         self._epoch_us = int(round(epoch_unix_s * 1e6))
-        self._schedules = []
+        self._links = []
         for sink in self._sinks:
             sink_rates = {**sink.default_rates, **overrides}
             if sink.wall_clock_heartbeat:
                 sink.set_heartbeat(_single("HEARTBEAT", _heartbeat_fields(armed=False), 0.0), sink_rates.pop("HEARTBEAT"))
-            self._schedules.append(_Schedule(sink_rates))
-        self._report_states = [_ReportState() for _ in self._sinks]
-        self._batch_steps = 1 if any(sink.wall_clock_heartbeat for sink in self._sinks) else self._BATCH_STEPS
+            self._links.append(_Link(sink, sink_rates))
         self._columns: Mapping[str, np.ndarray] | None = None
         self._shadow_names: list[str] = []
-        self._new_batch()
+        self._texts: list[str] = []  # for the next noted step
         self._next_due_s = -math.inf
         self._phase_name: str | None = None
         self._latest_time_s = -math.inf
@@ -609,8 +671,7 @@ class Telemetry:
             raise RuntimeError("telemetry: start() called twice")
         self._columns = columns
         self._shadow_names = names[:_REPORTED_SHADOWS]
-        self._texts += [(0, order, f"{label} = shadow {name}") for order, (label, name) in
-                        enumerate(zip(("AHRS2", "AHRS3"), self._shadow_names))]
+        self._texts = [f"{label} = shadow {name}" for label, name in zip(("AHRS2", "AHRS3"), self._shadow_names)]
         for sink in self._sinks:
             if sink.wall_clock_heartbeat:
                 sink.set_heartbeat(_single("HEARTBEAT", _heartbeat_fields(armed=True), 0.0))
@@ -631,51 +692,14 @@ class Telemetry:
         self._latest_time_s = time_s
         if phase_name != self._phase_name:
             self._phase_name = phase_name
-            step = len(self._rows)
-            self._texts.append((step, sum(noted == step for noted, _, _ in self._texts), f"phase: {phase_name}"))
-        self._rows.append(row)
-        self._times.append(time_s)
-        for due, schedule in zip(self._due, self._schedules):
-            due.append(schedule.take_due(time_s))
-        earliest_s = min((schedule.earliest_s() for schedule in self._schedules), default=math.inf)
+            self._texts.append(f"phase: {phase_name}")
+        for link in self._links:
+            link.note(row, time_s, self._texts)
+            if link.batch_is_full():
+                link.send(self._columns, self._epoch_us, self._shadow_names)
+        self._texts = []
+        earliest_s = min((link.schedule.earliest_s() for link in self._links), default=math.inf)
         self._next_due_s = earliest_s - _TIME_TOLERANCE_S
-        if len(self._rows) == self._batch_steps:
-            self._send()
-
-    def _new_batch(self) -> None:
-        self._rows: list[int] = []
-        self._times: list[float] = []
-        self._due: list[list[list[str]]] = [[] for _ in self._sinks]  # per sink, per noted step
-        self._texts: list[tuple[int, int, str]] = []  # (noted step, order, text)
-
-    def _messages(self, steps: _Steps, due: list[list[str]], state: _ReportState) -> mavlink_frames.Messages:
-        """One sink's messages of the noted steps, in send order: each step's texts, then the
-        messages due, in LOG_RATES order."""
-        parts = []
-        step_keys = np.arange(steps.count) * _SLOTS_PER_STEP
-        for step, order, text in self._texts:
-            data, lengths = mavlink_frames.pack(_CLASSES["STATUSTEXT"], 1, _status_text(text))
-            parts.append((step_keys[[step]] + order, _CLASSES["STATUSTEXT"], data, lengths, steps.time_s[[step]]))
-        for slot, (name, builder) in enumerate(_BUILDERS.items(), start=1):
-            chosen = np.flatnonzero([name in names for names in due])
-            if not len(chosen):
-                continue
-            for index, fields in enumerate(builder(steps.take(chosen), state)):
-                data, lengths = mavlink_frames.pack(_CLASSES[name], len(chosen), fields)
-                keys = step_keys[chosen] + slot * _SLOTS_PER_MESSAGE + index
-                parts.append((keys, _CLASSES[name], data, lengths, steps.time_s[chosen]))
-        return mavlink_frames.combine(parts)
-
-    def _send(self) -> None:
-        """Build, pack and send the messages of the noted steps; start a new batch."""
-        if self._rows:
-            steps = _Steps(self._columns, np.array(self._rows), np.array(self._times), self._epoch_us,
-                           self._shadow_names)
-            for sink, due, state in zip(self._sinks, self._due, self._report_states):
-                messages = self._messages(steps, due, state)
-                if len(messages):
-                    sink.send(messages, self._epoch_us)
-        self._new_batch()
 
     def close(self) -> None:
         """Send what is noted, report the vehicle disarmed, then close every sink. Safe to call twice."""
@@ -683,7 +707,8 @@ class Telemetry:
             return
         self._closed = True
         try:
-            self._send()
+            for link in self._links:
+                link.send(self._columns, self._epoch_us, self._shadow_names)
         finally:
             last_time_s = max(self._latest_time_s, 0.0)
             for sink in self._sinks:

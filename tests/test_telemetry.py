@@ -342,7 +342,7 @@ def test_live_udpin_answers_a_ground_station_that_calls_in():
         ground_station.mav.heartbeat_send(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
         heartbeat = receive(ground_station, "HEARTBEAT", timeout_s=5.0)
         assert (heartbeat.get_srcSystem(), heartbeat.get_srcComponent()) == (1, 1)
-        fed = run_steps(telemetry, 20)
+        fed = run_steps(telemetry, 100)  # 0.5 s: past the first live batch (LIVE_BATCH_S)
         assert_attitude_matches(receive(ground_station, "ATTITUDE").to_dict(), fed)
     finally:
         telemetry.close()
@@ -418,7 +418,7 @@ def write_until_killed(path: str) -> None:
     step = 0
     while True:
         telemetry.update(step / IMU_RATE_HZ, step % 400, "roll")
-        if step == 2000:  # past two batches (250 noted steps each, 1000 IMU steps at 50 Hz)
+        if step == 2000:  # past two batches (LOG_BATCH_STEPS = 250 noted steps, 1000 IMU steps at 50 Hz)
             print("written", flush=True)
         if step >= 2000:
             time.sleep(0.001)  # go on writing, at a pace that keeps the file small for mavlogdump

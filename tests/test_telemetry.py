@@ -574,6 +574,26 @@ def test_sys_status_health_follows_the_sensors(tmp_path):
     assert [bool(bits & gyro) for bits in health] == [True, True, True, True, False]
 
 
+def test_bad_numbers_never_end_the_stream(tmp_path):
+    """A diverged plant or a failed sensor reads NaN or infinity: floats carry them, integers become 0
+    (NaN) or their limit (infinity), and the log stays readable to the end."""
+    path = tmp_path / "telemetry.tlog"
+    telemetry = Telemetry([TlogSink(path)], epoch_unix_s=EPOCH_UNIX_S)
+    series, _ = synthetic_columns(401)
+    series["sensor_gyro"][200:] = np.nan
+    series["truth_latitude"][200:] = np.inf
+    series["truth_dcm"][200:] = np.nan
+    feed(telemetry, series)
+    telemetry.close()
+    records = mavlogdump_json(path)
+    assert "BAD_DATA" not in [record["meta"]["type"] for record in records]
+    late = [r["data"] for r in records if r["meta"]["type"] == "RAW_IMU" and r["data"]["time_usec"] >= EPOCH_UNIX_S * 1e6 + 1.5e6]
+    assert late and all(data["xgyro"] == 0 for data in late)
+    late_positions = [r["data"] for r in records if r["meta"]["type"] == "GLOBAL_POSITION_INT" and r["data"]["time_boot_ms"] >= 1500]
+    assert late_positions and all(data["lat"] == 2**31 - 1 for data in late_positions)
+    assert math.isnan([r["data"] for r in records if r["meta"]["type"] == "SIM_STATE"][-1]["q1"])
+
+
 def test_quaternion_from_dcm_rebuilds_the_rotation_for_any_attitude():
     generator = np.random.default_rng(5)
     axes = generator.normal(size=(200, 3))

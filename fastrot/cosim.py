@@ -8,11 +8,12 @@ Order of operations at IMU sample k (time t_k = k / imu_rate):
 3. on controller ticks (every imu_rate / controller_rate samples) the phase logic runs, then the
    controller reads the estimate for t_k (or the truth at t_k, when flying on truth) and sets the
    surface commands for the physics steps after t_k;
-4. the step is recorded: truth, sensor sample and controls at t_k, and the estimate for t_k;
-5. every estimator FMU (the one the controller flies on, then the shadows) consumes the sample of
-   t_k with doStep(t_k, h = 1 / imu_rate), all of them in one call from Python
-   (fastrot.estimator.EstimatorBank). As FMI defines it, their outputs then stand for t_k + h:
-   they are the estimate that steps 3 and 4 use at the next sample.
+4. every estimator FMU (the one the controller flies on, then the shadows) has its estimate for
+   t_k recorded and consumes the sample of t_k with doStep(t_k, h = 1 / imu_rate), all of them in
+   one call from Python (fastrot.estimator.EstimatorBank). As FMI defines it, their outputs then
+   stand for t_k + h: they are the estimate that steps 3 and 4 use at the next sample;
+5. the rest of the step is recorded (truth, sensor sample and controls at t_k), which completes
+   row k, and telemetry is told of it.
 
 So the estimate for t_k is built from the samples up to t_(k-1) (the gyro integrated over the
 interval that ends at t_k), it is compared with the truth of the same instant, and the controller
@@ -69,20 +70,28 @@ class Recorder:
     """Preallocated time series filled one row per step from flat source buffers.
 
     Each channel copies one whole buffer per step (one NumPy call), and is split into the named
-    keys of docs/run-folder.md only when the series is exported.
+    keys of docs/run-folder.md only when the series is exported. A channel made with `table` is
+    filled by someone else (the estimator bank, from C); `record` counts its row too.
     """
 
     def __init__(self, rows: int) -> None:
         self.rows = rows
         self.count = 0
-        self._channels: list[tuple[str, tuple, np.ndarray, np.ndarray]] = []
+        self._channels: list[tuple[str, tuple, np.ndarray]] = []
+        self._copies: list[tuple[np.ndarray, np.ndarray]] = []  # (source, table) copied by record
         self.time = np.zeros(rows)
         self.phase_index = np.zeros(rows, dtype=np.int16)
         self.mag_count = np.zeros(rows, dtype=np.int64)
         self.gps_count = np.zeros(rows, dtype=np.int64)
 
     def add(self, prefix: str, layout: tuple, source: np.ndarray) -> None:
-        self._channels.append((prefix, layout, source, np.zeros((self.rows, source.size), dtype=source.dtype)))
+        table = self.table(prefix, layout, source.size, source.dtype)
+        self._copies.append((source, table))
+
+    def table(self, prefix: str, layout: tuple, width: int, dtype=np.float64) -> np.ndarray:
+        table = np.zeros((self.rows, width), dtype=dtype)
+        self._channels.append((prefix, layout, table))
+        return table
 
     def record(self, time_s: float, phase_index: int, mag_count: int, gps_count: int) -> None:
         row = self.count
@@ -90,7 +99,7 @@ class Recorder:
         self.phase_index[row] = phase_index
         self.mag_count[row] = mag_count
         self.gps_count[row] = gps_count
-        for _, _, source, table in self._channels:
+        for source, table in self._copies:
             table[row] = source
         self.count = row + 1
 
@@ -100,7 +109,7 @@ class Recorder:
         rows = self.rows if rows is None else rows
         out = {"time": self.time[:rows], "phase_index": self.phase_index[:rows],
                "sensor_mag_count": self.mag_count[:rows], "sensor_gps_count": self.gps_count[:rows]}
-        for prefix, layout, _, table in self._channels:
+        for prefix, layout, table in self._channels:
             for name, start, shape in layout:
                 size = int(np.prod(shape)) if shape else 1
                 out[f"{prefix}{name}"] = table[:rows, start : start + size].reshape((rows, *shape))
@@ -228,9 +237,9 @@ def simulate(
     try:
         recorder.add("truth_", TRUTH_LAYOUT, truth.values)
         recorder.add("control_", CONTROL_LAYOUT, controls)
-        recorder.add("est_", estimator.output_layout, estimator.outputs)
-        for name, shadow in shadows.items():
-            recorder.add(f"shadow__{name}__", shadow.output_layout, shadow.outputs)
+        # the bank writes each estimator's outputs for t_k into row k, from C, before it steps
+        bank.record_into([recorder.table(prefix, fmu.output_layout, fmu.outputs.size) for prefix, fmu in
+                          [("est_", estimator), *((f"shadow__{name}__", shadow) for name, shadow in shadows.items())]])
         for k in range(max_steps):
             t = k * imu_dt
             plant_status = plant.advance(t)
@@ -262,10 +271,10 @@ def simulate(
                 if recoveries and recoveries[-1][1] is None and controller.recovered_time is not None:
                     recoveries[-1][1] = controller.recovered_time
                 plant.set_controls(controls[0], controls[1], controls[2])
+            bank.step_buffer(sample_pointer, sample.mag_count, imu_dt, sample.gps_count, record_row=k)
             recorder.record(t, clock.index, sample.mag_count, sample.gps_count)
             if telemetry is not None:
                 telemetry.update(t, k, clock.phase.name)
-            bank.step_buffer(sample_pointer, sample.mag_count, imu_dt, sample.gps_count)
             if progress is not None and k % 2000 == 0:
                 progress(k / max_steps)
     except KeyboardInterrupt as interrupt:  # Ctrl-C, or the CLI's SIGTERM handler

@@ -489,6 +489,9 @@ class EstimatorBank:
 
     While the bank steps them, the estimators' own `time` and magnetometer counter are kept here;
     `close()` hands them back, so the estimators can go on stepping on their own afterwards.
+
+    `record_into(tables)` has each step copy every estimator's outputs, as they stand before the
+    step, into row `record_row` of its table (from C: the co-simulation's recorder).
     """
 
     def __init__(self, estimators) -> None:
@@ -523,23 +526,44 @@ class EstimatorBank:
             *((e._last_counts or (0,) * len(COUNTER_INPUTS)) for e in self.estimators))
         self._counts = (ctypes.c_int32 * len(COUNTER_INPUTS))()
         self._outputs = (ctypes.c_void_p * count)(*(e.outputs.ctypes.data for e in self.estimators))
+        self._records = (ctypes.c_void_p * count)()  # NULL: not recorded
+        self._record_rows = 0
         self._statuses = (ctypes.c_int * count)()
         self._step = _bank_library().fastrot_bank_step
         self._bank_pointer = ctypes.byref(self._bank)
         self._h = {}
 
-    def step_buffer(self, values_pointer: ctypes.c_void_p, mag_count: int, h: float, gps_count: int = 0) -> None:
+    def record_into(self, tables) -> None:
+        """One table per estimator, in order: C-contiguous float64, rows as wide as its outputs.
+        The tables must outlive the bank's steps."""
+        tables = list(tables)
+        if len(tables) != len(self.estimators):
+            raise ValueError(f"EstimatorBank.record_into: {len(tables)} tables for {len(self.estimators)} estimators")
+        for table, estimator in zip(tables, self.estimators):
+            if not (table.dtype == np.float64 and table.ndim == 2 and table.flags.c_contiguous
+                    and table.shape[1] == estimator.outputs.size):
+                raise ValueError(f"EstimatorBank.record_into: a table for {estimator.outputs.size} outputs must be a "
+                                 f"C-contiguous float64 array of shape (rows, {estimator.outputs.size}), "
+                                 f"got {table.dtype} {table.shape}")
+        for index, table in enumerate(tables):
+            self._records[index] = table.ctypes.data
+        self._record_rows = min(len(table) for table in tables)
+
+    def step_buffer(self, values_pointer: ctypes.c_void_p, mag_count: int, h: float, gps_count: int = 0,
+                    record_row: int = 0) -> None:
         """Every estimator's `step_buffer(values_pointer, mag_count, h, gps_count)`, in order, in one
-        call. A refused step raises EstimatorError naming the instance; the ones after it stay
-        unstepped."""
+        call, after recording their outputs into row `record_row` of the `record_into` tables. A
+        refused step raises EstimatorError naming the instance; the ones after it stay unstepped."""
         h_argument = self._h.get(h)
         if h_argument is None:
             h_argument = self._h[h] = ctypes.c_double(h)
+        if self._record_rows and not 0 <= record_row < self._record_rows:
+            raise IndexError(f"EstimatorBank: record row {record_row} outside the tables' {self._record_rows} rows")
         counts = self._counts
         counts[0], counts[1] = mag_count, gps_count
         failed = self._step(self._bank_pointer, self._count, self._components, self._times,
-                            self._have_counts, self._last_counts, self._outputs, values_pointer,
-                            counts, h_argument, self._statuses)
+                            self._have_counts, self._last_counts, self._outputs, self._records,
+                            ctypes.c_size_t(record_row), values_pointer, counts, h_argument, self._statuses)
         if failed >= 0:
             estimator = self.estimators[failed]
             raise EstimatorError(estimator._failure(

@@ -10,6 +10,7 @@
  * difference. fastrot.estimator.EstimatorBank drives it and fastrot.fmu.build_bank() compiles it.
  */
 #include <stddef.h>
+#include <string.h>
 
 #include "fmi2FunctionTypes.h"
 
@@ -39,14 +40,25 @@ typedef struct {
  * they differ from lastCounts[i][..], doStep, advance times[i], read the outputs
  * into outputs[i]. statuses[i] gets each doStep status. Returns -1, or the index of the first
  * instance whose doStep failed (status above fmi2Warning); the instances after it are not
- * stepped. Returns -2 without stepping when the flag counts exceed MAX_FLAGS. */
+ * stepped. Returns -2 without stepping when the flag counts exceed MAX_FLAGS.
+ *
+ * Before any instance steps, each outputs[i] (the estimate for the sample's instant) is copied to
+ * row `recordRow` of records[i], a table of rows as wide as the outputs, where records[i] is not
+ * NULL: the co-simulation's recorder, which would otherwise copy them from Python. */
 __attribute__((visibility("default"))) int fastrot_bank_step(
     const Fmi2Bank *bank, size_t count, fmi2Component const components[], fmi2Real times[],
-    int haveCounts[], fmi2Integer lastCounts[][COUNTERS], fmi2Real *const outputs[], const fmi2Real sample[],
+    int haveCounts[], fmi2Integer lastCounts[][COUNTERS], fmi2Real *const outputs[],
+    fmi2Real *const records[], size_t recordRow, const fmi2Real sample[],
     const fmi2Integer counts[COUNTERS], fmi2Real h, fmi2Status statuses[])
 {
     if (bank->booleanCount > MAX_FLAGS || bank->integerCount > MAX_FLAGS) {
         return -2;
+    }
+    const size_t width = bank->realCount + bank->booleanCount + bank->integerCount;
+    for (size_t i = 0; i < count; ++i) {
+        if (records[i] != NULL) {
+            memcpy(records[i] + recordRow * width, outputs[i], width * sizeof(fmi2Real));
+        }
     }
     fmi2Boolean flags[MAX_FLAGS];
     fmi2Integer integerOutputs[MAX_FLAGS];

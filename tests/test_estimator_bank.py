@@ -61,6 +61,34 @@ def test_bank_gives_what_each_estimator_gives_alone():
             estimator.free()
 
 
+def test_bank_records_each_estimate_before_its_step():
+    alone = stepped_alone(SAMPLES, STREAM.mag_count)  # the outputs after each step
+    estimators = [Estimator(parameters, instance_name=f"e{i}") for i, parameters in enumerate(PARAMETERS)]
+    try:
+        bank = EstimatorBank(estimators)
+        rows = len(SAMPLES)
+        tables = [np.full((rows, estimator.outputs.size), np.nan) for estimator in estimators]
+        bank.record_into(tables)
+        buffer = np.zeros(len(SAMPLE_INPUTS))
+        pointer = ctypes.c_void_p(buffer.ctypes.data)
+        initial = [estimator.outputs.copy() for estimator in estimators]
+        for row, (sample, count, fixes) in enumerate(zip(SAMPLES, STREAM.mag_count, GPS_COUNT)):
+            buffer[:] = sample
+            bank.step_buffer(pointer, int(count), STREAM.h, int(fixes), record_row=row)
+        for table, first, (after_each_step, _) in zip(tables, initial, alone):
+            np.testing.assert_array_equal(table[0], first)  # row k: the estimate for t_k, before step k
+            np.testing.assert_array_equal(table[1:], after_each_step[:-1])
+        with pytest.raises(IndexError, match="record row 1500"):
+            bank.step_buffer(pointer, 0, STREAM.h, record_row=rows)
+        with pytest.raises(ValueError, match="2 tables for 3 estimators"):
+            bank.record_into(tables[:2])
+        with pytest.raises(ValueError, match="C-contiguous float64"):
+            bank.record_into([tables[0][:, :-1], *tables[1:]])
+    finally:
+        for estimator in estimators:
+            estimator.free()
+
+
 def test_a_refused_step_names_the_instance():
     estimators = [Estimator(instance_name="first"), Estimator(instance_name="second")]
     try:

@@ -47,17 +47,19 @@ def test_fmu_ships_its_sources_and_declares_the_capabilities(fmi_version):
         assert f'{capability}="true"' in description
 
 
-def copy_sources(destination: Path) -> tuple[Path, Path]:
-    core, glue = destination / "estimator", destination / "fmu_src"
+@pytest.fixture
+def private_sources(tmp_path, monkeypatch) -> tuple[Path, Path]:
+    """fastrot.fmu building from a copy of the sources (estimator/, fmu_src/) into its own cache."""
+    monkeypatch.setenv("FASTROT_CACHE_DIR", str(tmp_path / "cache"))
+    core, glue = tmp_path / "src" / "estimator", tmp_path / "src" / "fmu_src"
     shutil.copytree(REPOSITORY / "estimator", core)
     shutil.copytree(REPOSITORY / "fmu_src", glue, ignore=shutil.ignore_patterns("__pycache__"))
+    monkeypatch.setattr(fmu, "_source_directories", lambda: (core, glue))
     return core, glue
 
 
-def test_build_is_cached_and_rebuilt_when_a_source_or_the_table_changes(tmp_path, monkeypatch):
-    monkeypatch.setenv("FASTROT_CACHE_DIR", str(tmp_path / "cache"))
-    core, glue = copy_sources(tmp_path / "src")
-    monkeypatch.setattr(fmu, "_source_directories", lambda: (core, glue))
+def test_build_is_cached_and_rebuilt_when_a_source_or_the_table_changes(private_sources):
+    _, glue = private_sources
     first = fmu.build(2)
     stamp = first.stat().st_mtime_ns
     assert fmu.build(2) == first and first.stat().st_mtime_ns == stamp  # cache hit: not rebuilt
@@ -75,10 +77,7 @@ def test_build_is_cached_and_rebuilt_when_a_source_or_the_table_changes(tmp_path
         assert "0.5" in archive.read("sources/fmu_variables.h").decode().split('"magLatency"')[1].split("}")[0]
 
 
-def test_a_parallel_build_never_replaces_the_cached_fmu(tmp_path, monkeypatch):
-    monkeypatch.setenv("FASTROT_CACHE_DIR", str(tmp_path / "cache"))
-    core, glue = copy_sources(tmp_path / "src")
-    monkeypatch.setattr(fmu, "_source_directories", lambda: (core, glue))
+def test_a_parallel_build_never_replaces_the_cached_fmu(private_sources, monkeypatch):
     first = fmu.build(2)
     inode = first.stat().st_ino
     # a second builder that started before the first one finished, and finishes now

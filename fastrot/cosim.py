@@ -174,8 +174,9 @@ def simulate(
 ) -> RunResult:
     """Fly `scenario` once; `fly_on` ("estimate" or "truth") overrides the scenario's choice.
 
-    `telemetry` (a fastrot.telemetry.Telemetry) reads the recorded columns and is told of every step; `progress(fraction)` is called now
-    and then. Exceptions and Ctrl-C end the run with what was recorded so far.
+    `telemetry` (a fastrot.telemetry.Telemetry) reads the recorded columns and is told of every
+    step; `progress(fraction)` is called now and then. Exceptions and Ctrl-C end the run with what
+    was recorded so far.
     """
     from fastrot.controller import Controller
     from fastrot.estimator import Estimator, EstimatorBank
@@ -238,8 +239,9 @@ def simulate(
         recorder.add("truth_", TRUTH_LAYOUT, truth.values)
         recorder.add("control_", CONTROL_LAYOUT, controls)
         # the bank writes each estimator's outputs for t_k into row k, from C, before it steps
-        bank.record_into([recorder.table(prefix, fmu.output_layout, fmu.outputs.size) for prefix, fmu in
-                          [("est_", estimator), *((f"shadow__{name}__", shadow) for name, shadow in shadows.items())]])
+        prefixes = ["est_", *(f"shadow__{name}__" for name in shadows)]
+        bank.record_into([recorder.table(prefix, instance.output_layout, instance.outputs.size)
+                          for prefix, instance in zip(prefixes, estimators)])
         for k in range(max_steps):
             t = k * imu_dt
             plant_status = plant.advance(t)

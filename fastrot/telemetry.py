@@ -210,8 +210,8 @@ def orthonormality_error(dcm) -> np.ndarray:
 def _clamped_int(values, low: int, high: int) -> np.ndarray:
     """Round into an integer field's range; NaN (a bad sensor reading) becomes 0 rather than an
     exception, since telemetry must never end a run."""
-    values = np.asarray(values, dtype=float)
-    rounded = np.clip(np.rint(np.nan_to_num(values, nan=0.0)), low, high)
+    rounded = np.clip(np.rint(np.asarray(values, dtype=float)), low, high)
+    rounded[np.isnan(rounded)] = 0.0  # (np.nan_to_num: 11-12 us a call, this whole function 3-4 us)
     return rounded.astype(np.int64)
 
 

@@ -11,8 +11,10 @@ Measured in one run, best of R interleaved repeats (other work on the machine on
   * the plant alone: the same flight through JSBSimGlider.advance at the IMU rate (JSBSim plus the
     truth reads the sensors need), the floor of any loop that runs the sensors in Python;
   * the real-time factor of each (issue 4: target >= 150x with JSBSim at 400 Hz, estimator 200 Hz);
+  * the whole job of `fastrot run` (the flight with tlog, the truth-flown reference, the run folder
+    with its plots), without the process start-up;
   * the whole suite (`fastrot suite scenarios/`, one process per core) wall time (target <= 3 min).
-Report generation (plots) is outside the flight timings; it is part of the suite timing.
+Report generation (plots) is outside the flight timings; it is part of the job and suite timings.
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ import time
 from pathlib import Path
 
 from fastrot.cosim import build_plant, simulate
-from fastrot.runner import run_suite
+from fastrot.runner import run_scenario, run_suite
 from fastrot.scenario import load_scenario
 from fastrot.telemetry import Telemetry, TlogSink
 
@@ -107,6 +109,14 @@ def main() -> None:
         print(f"  {name:42s} {wall:7.3f} s   real-time factor {sim_time / wall:7.1f}x   {wall / bare:5.2f}x bare")
     tlog_cost = best["co-simulation (shadows + tlog)"] / best["co-simulation (shadows, no telemetry)"]
     print(f"  telemetry (tlog at log rates) costs {tlog_cost:.2f}x the run without it")
+
+    with tempfile.TemporaryDirectory() as folder:
+        job = float("inf")
+        for _ in range(arguments.repeats):
+            start = time.perf_counter()
+            run_scenario(scenario, Path(folder) / "run", show_progress=False)
+            job = min(job, time.perf_counter() - start)
+    print(f"  {'fastrot run (whole job, in process)':42s} {job:7.3f} s")
 
     if not arguments.no_suite:
         paths = sorted((ROOT / "scenarios").glob("*.toml"))

@@ -563,7 +563,7 @@ LIVE_BATCH_S = 0.25
 
 
 class _Link:
-    """One sink, its messages' schedule, and the noted steps it has not been sent yet."""
+    """One sink, its messages' schedule, and the noted steps it has not sent yet."""
 
     def __init__(self, sink, rates: Mapping[str, float]) -> None:
         self.sink = sink

@@ -261,6 +261,11 @@ def required_columns(shadow_names: Iterable[str]) -> list[str]:
     return keys
 
 
+def _unix_time_us(epoch_us: int, times_s: np.ndarray) -> np.ndarray:
+    """Epoch + simulated time in whole microseconds: the messages' time fields and the tlog's stamps."""
+    return epoch_us + np.rint(np.asarray(times_s) * 1e6).astype(np.int64)
+
+
 class _Steps:
     """The recorded rows of the steps one batch of messages describes, column by column."""
 
@@ -270,7 +275,7 @@ class _Steps:
         self.count = len(rows)
         self.time_s = time_s
         self.time_boot_ms = (time_s * 1000.0).astype(np.int64) & 0xFFFFFFFF
-        self.time_unix_us = epoch_us + np.rint(time_s * 1e6).astype(np.int64)
+        self.time_unix_us = _unix_time_us(epoch_us, time_s)
 
     def take(self, indices: np.ndarray) -> "_Steps":
         return _Steps(self.columns, self.rows[indices], self.time_s[indices], self.epoch_us, self.shadow_names)
@@ -725,10 +730,6 @@ class Telemetry:
         self.close()
 
 
-def _unix_us(messages: mavlink_frames.Messages, epoch_us: int) -> np.ndarray:
-    return epoch_us + np.rint(messages.times_s * 1e6).astype(np.int64)
-
-
 class TlogSink:
     """A tlog file: each packet preceded by its 8-byte big-endian us timestamp (epoch + simulated
     time), flushed after every batch so an interrupted run leaves a readable file."""
@@ -743,7 +744,7 @@ class TlogSink:
 
     def send(self, messages: mavlink_frames.Messages, epoch_us: int) -> None:
         # the low two bits of the stamp hold MAVProxy's link number
-        stamps = _unix_us(messages, epoch_us) & ~3
+        stamps = _unix_time_us(epoch_us, messages.times_s) & ~3
         data, _ = mavlink_frames.frame(messages, self._sequence, SYSTEM_ID, COMPONENT_ID, stamps_us=stamps)
         self._sequence = (self._sequence + len(messages)) % 256
         self._file.write(data)

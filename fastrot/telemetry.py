@@ -34,9 +34,12 @@ What goes where:
 - AHRS2 / AHRS3: the first and second shadow estimators (their names are announced as STATUSTEXT
   at the start); a shadow estimates attitude only, so the position fields carry the true position.
   AHRS3's v1..v3 are that shadow's gyro gains, v4 its gain boost.
-- GLOBAL_POSITION_INT, GPS_RAW_INT, VFR_HUD: true position and velocity (the estimator has no
-  position; these stand in for a perfect GPS), heading from the estimate, measured airspeed,
-  relative altitude above the start point.
+- GLOBAL_POSITION_INT, VFR_HUD: true position and velocity (the estimator has no position; these
+  stand in for a navigation solution), heading from the estimate, measured airspeed, relative
+  altitude above the start point.
+- GPS_RAW_INT: the simulated receiver's latest fix, as the estimator got it: its velocity gives
+  `vel` and `cog` (with the receiver's latency and noise), its position is the true one (the
+  receiver model has none); `fix_type` NO_GPS before the first fix and in runs without a GPS.
 - SYS_STATUS: gyro, accelerometer, magnetometer, airspeed, GPS, AHRS and stabilisation present and
   enabled; gyro, accelerometer and AHRS healthy unless the estimator rejected a sample since the
   previous report, the magnetometer healthy if a new sample arrived since the previous report.
@@ -241,7 +244,7 @@ def _message_class(name: str):
 
 #: the recorded columns telemetry reads (keys of docs/run-folder.md), besides each reported shadow's
 #: `shadow__<name>__<attribute>` for the attributes of _SHADOW_ATTRIBUTES
-SAMPLE_ATTRIBUTES = ("gyro", "accel", "mag", "mag_count", "airspeed")
+SAMPLE_ATTRIBUTES = ("gyro", "accel", "mag", "mag_count", "airspeed", "gps_velocity", "gps_count")
 ESTIMATE_ATTRIBUTES = (
     "q", "euler", "dcm", "gyro_gain", "gyro_drift", "spin_rate", "gain_boost",
     "error_roll_pitch", "error_yaw", "integrators_frozen", "calibrating", "rejected_samples",
@@ -406,9 +409,8 @@ def _named_values(steps: _Steps, state) -> list:
     return messages
 
 
-def _ground_speed(steps: _Steps) -> np.ndarray:
-    velocity = steps["truth_velocity_ned"]
-    return np.hypot(velocity[:, 0], velocity[:, 1])
+def _ground_speed(velocity_ned: np.ndarray) -> np.ndarray:
+    return np.hypot(velocity_ned[:, 0], velocity_ned[:, 1])
 
 
 def _global_position_int(steps: _Steps, state) -> list:
@@ -424,21 +426,26 @@ def _global_position_int(steps: _Steps, state) -> list:
 
 def _vfr_hud(steps: _Steps, state) -> list:
     return [{
-        "airspeed": steps["sensor_airspeed"], "groundspeed": _ground_speed(steps),
+        "airspeed": steps["sensor_airspeed"], "groundspeed": _ground_speed(steps["truth_velocity_ned"]),
         "heading": _centidegrees_0_360(steps["est_euler"][:, 2]) // 100,
         "alt": steps["truth_altitude"], "climb": -steps["truth_velocity_ned"][:, 2],
     }]  # fmt: skip
 
 
 def _gps_raw_int(steps: _Steps, state) -> list:
-    velocity, ground_speed = steps["truth_velocity_ned"], _ground_speed(steps)
+    velocity = steps["sensor_gps_velocity"]
+    ground_speed = _ground_speed(velocity)
+    have_fix = steps["sensor_gps_count"] > 0
     # course over ground is undefined when standing still (the turntable): MAVLink's "unknown"
-    course = np.where(ground_speed > 0.1, _centidegrees_0_360(np.arctan2(velocity[:, 1], velocity[:, 0])), _UINT16_UNKNOWN)
+    course = np.where(have_fix & (ground_speed > 0.1),
+                      _centidegrees_0_360(np.arctan2(velocity[:, 1], velocity[:, 0])), _UINT16_UNKNOWN)
     return [{
-        "time_usec": steps.time_unix_us, "fix_type": mavlink.GPS_FIX_TYPE_3D_FIX,
+        "time_usec": steps.time_unix_us,
+        "fix_type": np.where(have_fix, mavlink.GPS_FIX_TYPE_3D_FIX, mavlink.GPS_FIX_TYPE_NO_GPS),
         "lat": _degrees_e7(steps["truth_latitude"]), "lon": _degrees_e7(steps["truth_longitude"]),
         "alt": _int32(steps["truth_altitude"] * 1000.0), "eph": _UINT16_UNKNOWN, "epv": _UINT16_UNKNOWN,
-        "vel": _clamped_int(ground_speed * 100.0, 0, 65534), "cog": course, "satellites_visible": 255,
+        "vel": np.where(have_fix, _clamped_int(ground_speed * 100.0, 0, 65534), _UINT16_UNKNOWN),
+        "cog": course, "satellites_visible": 255,
     }]  # fmt: skip
 
 

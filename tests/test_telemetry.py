@@ -108,6 +108,9 @@ def synthetic_step(step: int, shadow_names=tuple(SHADOW_OFFSETS_DEG)):
         mag=np.array([21.0, 1.5, 43.0]),
         mag_count=step // 50,  # 4 Hz
         airspeed=36.5,
+        # a 4 Hz receiver whose first fix comes at 0.5 s; it reads a little off the truth
+        gps_velocity=np.array([29.5, 10.5, 19.75]) if step >= 100 else np.zeros(3),
+        gps_count=max(0, step // 50 - 1),
     )
     lag = rotation(np.array([1.0, 0.0, 0.0]), math.radians(2.0))
     estimate = fake_estimate(truth.dcm @ lag, step)
@@ -137,7 +140,7 @@ def synthetic_columns(steps: int, shadow_names=tuple(SHADOW_OFFSETS_DEG)) -> tup
     for attribute in ("dcm", "body_rate", "specific_force", "velocity_ned", "position_ned",
                       "latitude", "longitude", "altitude", "airspeed", "alpha", "beta"):  # fmt: skip
         series[f"truth_{attribute}"] = np.array([np.copy(getattr(row[1], attribute)) for row in rows])
-    for attribute in ("gyro", "accel", "mag", "mag_count", "airspeed"):
+    for attribute in ("gyro", "accel", "mag", "mag_count", "airspeed", "gps_velocity", "gps_count"):
         series[f"sensor_{attribute}"] = np.array([getattr(row[2], attribute) for row in rows])
     for index, name in enumerate(("aileron", "elevator", "rudder")):
         series[f"control_{name}"] = np.array([row[5][index] for row in rows])
@@ -574,6 +577,29 @@ def test_sys_status_health_follows_the_sensors(tmp_path):
     assert [bool(bits & gyro) for bits in health] == [True, True, True, True, False]
 
 
+def test_gps_raw_int_reports_no_gps_until_the_receiver_has_a_fix(tmp_path):
+    """The receiver's first fix comes at 0.5 s (synthetic_step); a run without a GPS never has one."""
+    fix_types = {}
+    for name, without_gps in (("with", False), ("without", True)):
+        path = tmp_path / f"{name}.tlog"
+        telemetry = Telemetry([TlogSink(path)], epoch_unix_s=EPOCH_UNIX_S)
+        series, _ = synthetic_columns(201)  # GPS_RAW_INT at 0, 0.2, .. 1.0 s
+        if without_gps:
+            series["sensor_gps_count"][:] = 0
+            series["sensor_gps_velocity"][:] = 0.0
+        feed(telemetry, series)
+        telemetry.close()
+        log = mavutil.mavlink_connection(str(path), dialect="ardupilotmega")
+        messages = []
+        while (message := log.recv_match(type="GPS_RAW_INT")) is not None:
+            messages.append(message)
+        log.close()
+        assert all(m.vel == 65535 and m.cog == 65535 for m in messages if m.fix_type == mavlink.GPS_FIX_TYPE_NO_GPS)
+        fix_types[name] = [m.fix_type for m in messages]
+    no_gps, fix = mavlink.GPS_FIX_TYPE_NO_GPS, mavlink.GPS_FIX_TYPE_3D_FIX
+    assert fix_types == {"with": [no_gps, no_gps, no_gps, fix, fix, fix], "without": [no_gps] * 6}
+
+
 def test_bad_numbers_never_end_the_stream(tmp_path):
     """A diverged plant or a failed sensor reads NaN or infinity: floats carry them, integers become 0
     (NaN) or their limit (infinity), and the log stays readable to the end."""
@@ -638,10 +664,11 @@ def test_flight_and_sensor_messages_carry_the_inputs_in_their_units(tmp_path):
     assert hud.groundspeed == pytest.approx(math.hypot(*truth.velocity_ned[:2]), rel=1e-6)
     assert hud.heading == int(math.degrees(estimate.euler[2]) % 360)
 
-    gps = last["GPS_RAW_INT"]
+    gps = last["GPS_RAW_INT"]  # the receiver's fix, not the truth
     assert gps.fix_type == mavlink.GPS_FIX_TYPE_3D_FIX and gps.time_usec == EPOCH_UNIX_S * 1e6 + 1e6
-    assert gps.vel == round(math.hypot(*truth.velocity_ned[:2]) * 100)
-    assert gps.cog == round(math.degrees(math.atan2(truth.velocity_ned[1], truth.velocity_ned[0])) * 100)
+    assert gps.vel == round(math.hypot(*sample.gps_velocity[:2]) * 100)
+    assert gps.cog == round(math.degrees(math.atan2(sample.gps_velocity[1], sample.gps_velocity[0])) * 100)
+    assert gps.lat == position.lat and gps.alt == position.alt
 
     highres = last["HIGHRES_IMU"]
     np.testing.assert_allclose([highres.xgyro, highres.ygyro, highres.zgyro], down(sample.gyro), rtol=1e-6)

@@ -40,9 +40,10 @@ What goes where:
 - GPS_RAW_INT: the simulated receiver's latest fix, as the estimator got it: its velocity gives
   `vel` and `cog` (with the receiver's latency and noise), its position is the true one (the
   receiver model has none); `fix_type` NO_GPS before the first fix and in runs without a GPS.
-- SYS_STATUS: gyro, accelerometer, magnetometer, airspeed, GPS, AHRS and stabilisation present and
-  enabled; gyro, accelerometer and AHRS healthy unless the estimator rejected a sample since the
-  previous report, the magnetometer healthy if a new sample arrived since the previous report.
+- SYS_STATUS: gyro, accelerometer, magnetometer, airspeed, AHRS and stabilisation present and
+  enabled, and the GPS once it has delivered a fix; gyro, accelerometer and AHRS healthy unless the
+  estimator rejected a sample since the previous report, the magnetometer and the GPS healthy if a
+  new sample or fix arrived since the previous report.
 - SYSTEM_TIME: epoch + simulated time.
 - HIGHRES_IMU (SI; magnetometer in gauss), SCALED_IMU (mG, mrad/s, mgauss) and RAW_IMU (the counts
   of an MPU-6000 at +/-2000 deg/s and +/-16 g and an HMC5883L at +/-1.3 Ga) with the simulated sample.
@@ -303,6 +304,7 @@ class _ReportState:
     def __init__(self) -> None:
         self.rejections: float | None = None
         self.mag_count: float | None = None
+        self.gps_count: float | None = None
         self.imu_mag_count: float | None = None
 
 
@@ -323,16 +325,19 @@ def _heartbeat_fields(armed: bool) -> dict:
 
 
 def _sys_status(steps: _Steps, state: _ReportState) -> list:
-    rejections, mag_count = steps["est_rejected_samples"], steps["sensor_mag_count"]
-    health = np.full(steps.count, _SENSORS, dtype=np.int64)
+    rejections, mag_count, gps_count = steps["est_rejected_samples"], steps["sensor_mag_count"], steps["sensor_gps_count"]
+    gps = mavlink.MAV_SYS_STATUS_SENSOR_GPS
+    present = np.where(gps_count > 0, _SENSORS, _SENSORS & ~gps)  # a GPS shows itself by its first fix
+    health = present.copy()
     rejected = _changed(rejections, state.rejections) & (state.rejections is not None or np.arange(steps.count) > 0)
     health[rejected] &= ~_INERTIAL_SENSORS
     mag_silent = ~_changed(mag_count, state.mag_count)
     health[mag_silent] &= ~mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG
+    health[~_changed(gps_count, state.gps_count)] &= ~gps
     health[~np.isfinite(steps["sensor_airspeed"])] &= ~mavlink.MAV_SYS_STATUS_SENSOR_DIFFERENTIAL_PRESSURE
-    state.rejections, state.mag_count = rejections[-1], mag_count[-1]
+    state.rejections, state.mag_count, state.gps_count = rejections[-1], mag_count[-1], gps_count[-1]
     return [{
-        "onboard_control_sensors_present": _SENSORS, "onboard_control_sensors_enabled": _SENSORS,
+        "onboard_control_sensors_present": present, "onboard_control_sensors_enabled": present,
         "onboard_control_sensors_health": health, "voltage_battery": _UINT16_UNKNOWN,
         "current_battery": -1, "battery_remaining": -1,
     }]  # fmt: skip

@@ -564,17 +564,22 @@ def test_sys_status_health_follows_the_sensors(tmp_path):
     series, _ = synthetic_columns(801)  # SYS_STATUS at 0, 1, 2, 3, 4 s
     series["sensor_mag_count"][300:] = 6  # the magnetometer stops delivering after 1.5 s
     series["est_rejected_samples"][700:] = 1  # a rejected sample at 3.5 s
+    series["sensor_gps_count"][400:] = series["sensor_gps_count"][400]  # the receiver's last fix at 2 s
     feed(telemetry, series)
     telemetry.close()
     log = mavutil.mavlink_connection(str(path), dialect="ardupilotmega")
-    health = []
+    health, present = [], []
     while (message := log.recv_match(type="SYS_STATUS")) is not None:
         assert message.onboard_control_sensors_present == message.onboard_control_sensors_enabled
         health.append(message.onboard_control_sensors_health)
+        present.append(message.onboard_control_sensors_present)
     log.close()
     mag, gyro = mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG, mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO
     assert [bool(bits & mag) for bits in health] == [True, True, True, False, False]
     assert [bool(bits & gyro) for bits in health] == [True, True, True, True, False]
+    gps = mavlink.MAV_SYS_STATUS_SENSOR_GPS  # its first fix comes at 0.5 s (synthetic_step)
+    assert [bool(bits & gps) for bits in present] == [False, True, True, True, True]
+    assert [bool(bits & gps) for bits in health] == [False, True, True, False, False]
 
 
 def test_gps_raw_int_reports_no_gps_until_the_receiver_has_a_fix(tmp_path):

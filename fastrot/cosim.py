@@ -8,12 +8,16 @@ Order of operations at IMU sample k (time t_k = k / imu_rate):
 3. on controller ticks (every imu_rate / controller_rate samples) the phase logic runs, then the
    controller reads the estimate for t_k (or the truth at t_k, when flying on truth) and sets the
    surface commands for the physics steps after t_k;
-4. every estimator FMU (the one the controller flies on, then the shadows) has its estimate for
-   t_k recorded and consumes the sample of t_k with doStep(t_k, h = 1 / imu_rate), all of them in
-   one call from Python (fastrot.estimator.EstimatorBank). As FMI defines it, their outputs then
-   stand for t_k + h: they are the estimate that steps 3 and 4 use at the next sample;
+4. the estimator FMU the controller flies on has its estimate for t_k recorded and consumes the
+   sample of t_k with doStep(t_k, h = 1 / imu_rate) (fastrot.estimator.EstimatorBank: the FMI
+   calls made from C). As FMI defines it, its outputs then stand for t_k + h: they are the
+   estimate that step 3 uses at the next sample;
 5. the rest of the step is recorded (truth, sensor sample and controls at t_k), which completes
-   row k, and telemetry is told of it.
+   row k, and telemetry is told of it;
+6. the shadow estimators do what step 4 does, on the recorded sample of t_k, on a thread of their
+   own a few rows behind (fastrot.estimator.BackgroundBank): nothing in the loop waits for them,
+   telemetry waits before it reads their rows, and the run waits for them at its end. Each gets
+   the same FMI calls in the same order as if it were stepped in step 4.
 
 So the estimate for t_k is built from the samples up to t_(k-1) (the gyro integrated over the
 interval that ends at t_k), it is compared with the truth of the same instant, and the controller
@@ -41,6 +45,9 @@ from fastrot.scenario import Phase, Scenario, ScenarioError
 SENSOR_LAYOUT = (("gyro", 0, (3,)), ("accel", 3, (3,)), ("mag", 6, (3,)), ("airspeed", 9, ()),
                  ("gps_velocity", 10, (3,)))
 CONTROL_LAYOUT = (("aileron", 0, ()), ("elevator", 1, ()), ("rudder", 2, ()))
+# The shadows' thread is handed recorded rows this many at a time (0.1 s at 200 Hz): waking it
+# for each row would cost more than its steps save.
+SHADOW_PUBLISH_ROWS = 20
 
 
 class Status:
@@ -84,9 +91,11 @@ class Recorder:
         self.mag_count = np.zeros(rows, dtype=np.int64)
         self.gps_count = np.zeros(rows, dtype=np.int64)
 
-    def add(self, prefix: str, layout: tuple, source: np.ndarray) -> None:
+    def add(self, prefix: str, layout: tuple, source: np.ndarray) -> np.ndarray:
+        """A channel copied from `source` at each `record`; returns its table."""
         table = self.table(prefix, layout, source.size, source.dtype)
         self._copies.append((source, table))
+        return table
 
     def table(self, prefix: str, layout: tuple, width: int, dtype=np.float64) -> np.ndarray:
         table = np.zeros((self.rows, width), dtype=dtype)
@@ -179,7 +188,7 @@ def simulate(
     was recorded so far.
     """
     from fastrot.controller import Controller
-    from fastrot.estimator import Estimator, EstimatorBank
+    from fastrot.estimator import BackgroundBank, Estimator, EstimatorBank
     from fastrot.sensors import SensorModel
 
     fly_on = fly_on or scenario.fly_on
@@ -209,8 +218,10 @@ def simulate(
     }
 
     estimators = (estimator, *shadows.values())
-    # one call from Python steps them all, with the same FMI calls each would make on its own
-    bank = EstimatorBank(estimators)
+    # One call from Python steps the estimator the controller flies on, with the same FMI calls it
+    # would make on its own; the shadows step on a thread of their own, on the recorded samples.
+    bank = EstimatorBank([estimator])
+    shadow_bank = BackgroundBank(shadows.values()) if shadows else None
     recorder = Recorder(max_steps)
     controls = np.zeros(3)
     clock = _PhaseClock(scenario.phases)
@@ -238,10 +249,14 @@ def simulate(
     try:
         recorder.add("truth_", TRUTH_LAYOUT, truth.values)
         recorder.add("control_", CONTROL_LAYOUT, controls)
-        # the bank writes each estimator's outputs for t_k into row k, from C, before it steps
-        prefixes = ["est_", *(f"shadow__{name}__" for name in shadows)]
-        bank.record_into([recorder.table(prefix, instance.output_layout, instance.outputs.size)
-                          for prefix, instance in zip(prefixes, estimators)])
+        # the banks write each estimator's outputs for t_k into row k, from C, before it steps
+        def tables(prefixes, instances):
+            return [recorder.table(prefix, instance.output_layout, instance.outputs.size)
+                    for prefix, instance in zip(prefixes, instances)]
+
+        bank.record_into(tables(["est_"], [estimator]))
+        if shadow_bank is not None:
+            shadow_bank.record_into(tables([f"shadow__{name}__" for name in shadows], shadows.values()))
         for k in range(max_steps):
             t = k * imu_dt
             plant_status = plant.advance(t)
@@ -251,11 +266,15 @@ def simulate(
             truth.time = t
             sample = sensors.sample(truth)
             if k == 0:
-                recorder.add("sensor_", SENSOR_LAYOUT, sample.values)
-                # every estimator reads the sample straight from the sensor model's buffer
+                samples = recorder.add("sensor_", SENSOR_LAYOUT, sample.values)
+                # the flown estimator reads the sample straight from the sensor model's buffer,
+                # the shadows its recorded copy
                 sample_pointer = ctypes.c_void_p(sample.values.ctypes.data)
+                if shadow_bank is not None:
+                    shadow_bank.start(samples, recorder.mag_count, recorder.gps_count, imu_dt)
                 if telemetry is not None:
-                    telemetry.start(recorder.columns(), shadow_names)
+                    telemetry.start(recorder.columns(), shadow_names,
+                                    wait_for_rows=shadow_bank.wait if shadow_bank is not None else None)
             if k % controller_every == 0:
                 if not clock.advance(t, signal):
                     break
@@ -275,6 +294,8 @@ def simulate(
                 plant.set_controls(controls[0], controls[1], controls[2])
             bank.step_buffer(sample_pointer, sample.mag_count, imu_dt, sample.gps_count, record_row=k)
             recorder.record(t, clock.index, sample.mag_count, sample.gps_count)
+            if shadow_bank is not None and recorder.count % SHADOW_PUBLISH_ROWS == 0:
+                shadow_bank.publish(recorder.count)
             if telemetry is not None:
                 telemetry.update(t, k, clock.phase.name)
             if progress is not None and k % 2000 == 0:
@@ -284,10 +305,19 @@ def simulate(
     except Exception as error:  # a run never loses its data: record why it ended instead
         status, reason = Status.ERROR, f"{type(error).__name__} at t = {k * imu_dt:.3f} s: {error}"
     finally:
+        if shadow_bank is not None:
+            shadow_bank.stop(recorder.count)  # every recorded row gets its shadow estimates
         wall_time = time.perf_counter() - wall_start
-        bank.close()
+        for each_bank in (bank, shadow_bank):
+            if each_bank is not None:
+                each_bank.close()
         for fmu in estimators:
             fmu.free()
+    if shadow_bank is not None and shadow_bank.failure is not None:
+        # a shadow refused a step: the run ends where it did, as if the loop had stopped there
+        recorder.count = min(recorder.count, shadow_bank.failed_row)
+        if status != Status.ERROR:
+            status, reason = Status.ERROR, f"EstimatorError at t = {shadow_bank.failed_row * imu_dt:.3f} s: {shadow_bank.failure}"
 
     series = recorder.series()
     series["phase_names"] = np.array([phase.name for phase in scenario.phases])

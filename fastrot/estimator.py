@@ -162,6 +162,7 @@ class Estimator:
             self.slave.instantiate(logMessage=self._log_fmi3)
         self._component = ctypes.c_void_p(self.slave.component)
         self._freed = False
+        self._stepping_bank = None  # a BackgroundBank whose thread steps this instance, while it does
         self._advance, self._read_outputs = self._build_fast_path()
         try:
             self._initialise()
@@ -425,6 +426,8 @@ class Estimator:
         self._initialise()
 
     def free(self) -> None:
+        if self._stepping_bank is not None:  # never free an instance under a running thread
+            self._stepping_bank.stop(self._stepping_bank.stepped_rows)
         if not self._freed:
             self._freed = True
             # Raw call: terminating an instance that never got initialised is refused (status
@@ -479,6 +482,10 @@ class _Fmi2Bank(ctypes.Structure):
 def _bank_library():
     library = ctypes.CDLL(str(fmu_build.build_bank()))
     library.fastrot_bank_step.restype = ctypes.c_int
+    library.fastrot_worker_start.restype = ctypes.c_void_p
+    library.fastrot_worker_publish.argtypes = (ctypes.c_void_p, ctypes.c_size_t)
+    for name in ("fastrot_worker_publish", "fastrot_worker_wait", "fastrot_worker_stop"):
+        getattr(library, name).restype = ctypes.c_int
     return library
 
 
@@ -535,7 +542,7 @@ class EstimatorBank:
 
     def record_into(self, tables) -> None:
         """One table per estimator, in order: C-contiguous float64, rows as wide as its outputs.
-        The tables must outlive the bank's steps."""
+        The bank keeps them alive while it writes into them."""
         tables = list(tables)
         if len(tables) != len(self.estimators):
             raise ValueError(f"EstimatorBank.record_into: {len(tables)} tables for {len(self.estimators)} estimators")
@@ -545,6 +552,7 @@ class EstimatorBank:
                 raise ValueError(f"EstimatorBank.record_into: a table for {estimator.outputs.size} outputs must be a "
                                  f"C-contiguous float64 array of shape (rows, {estimator.outputs.size}), "
                                  f"got {table.dtype} {table.shape}")
+        self._record_tables = tables
         for index, table in enumerate(tables):
             self._records[index] = table.ctypes.data
         self._record_rows = min(len(table) for table in tables)
@@ -579,3 +587,97 @@ class EstimatorBank:
             if self._have_counts[index]:
                 estimator._last_counts = tuple(self._last_counts[index])
 
+
+
+class BackgroundBank(EstimatorBank):
+    """An EstimatorBank whose estimators step on a C thread of their own (fmu_src/fmi2_bank.c's
+    BankWorker), behind the co-simulation: for the estimators nothing in the loop waits for, the
+    shadows. The loop records each sample into a table and publishes rows as it goes; the worker
+    steps every estimator on every published row, in order, writing each estimate into its
+    `record_into` table as the synchronous bank does, so the tables come out the same.
+
+        bank.record_into(tables); bank.start(samples, mag_counts, gps_counts, h)
+        bank.publish(rows)   # rows below `rows` are recorded: step them when you can
+        bank.wait(rows)      # until they are stepped (before their estimates are read)
+        bank.stop(rows)      # step the rows below `rows` and end the thread; then close()
+
+    A refused step stops the worker: `failure` says which instance, `failed_row` at which row (the
+    rows below it are stepped by every estimator), and the next `publish` raises EstimatorError.
+    """
+
+    def __init__(self, estimators) -> None:
+        super().__init__(estimators)
+        self._worker = None
+        self._arrays = ()  # what the worker reads, kept alive with it
+        self._h_value = 0.0
+        self.stepped_rows = 0
+        self.failed_row: int | None = None
+        self.failure: str | None = None
+
+    def start(self, samples: np.ndarray, mag_counts: np.ndarray, gps_counts: np.ndarray, h: float) -> None:
+        """Step on the rows of `samples` (C-contiguous float64, a sample a row in SAMPLE_INPUTS
+        order) and of the counter columns (C-contiguous int64), one row per record-table row."""
+        if self._worker is not None:
+            raise RuntimeError("BackgroundBank: already started")
+        if not (samples.dtype == np.float64 and samples.ndim == 2 and samples.shape[1] == len(SAMPLE_INPUTS)):
+            raise ValueError(f"BackgroundBank.start: samples must be float64 rows of {len(SAMPLE_INPUTS)} inputs, "
+                             f"got {samples.dtype} {samples.shape}")
+        for name, array in (("samples", samples), ("mag_counts", mag_counts), ("gps_counts", gps_counts)):
+            if not array.flags.c_contiguous or len(array) < self._record_rows or (
+                    name != "samples" and array.dtype != np.int64):
+                raise ValueError(f"BackgroundBank.start: {name} must be C-contiguous{'' if name == 'samples' else ' int64'} "
+                                 f"with at least the record tables' {self._record_rows} rows")
+        self._arrays = (samples, mag_counts, gps_counts)
+        self._h_value = h
+        worker = _bank_library().fastrot_worker_start(
+            self._bank_pointer, self._count, self._components, self._times, self._have_counts,
+            self._last_counts, self._outputs, self._records, self._statuses,
+            ctypes.c_void_p(samples.ctypes.data), ctypes.c_size_t(samples.shape[1]),
+            ctypes.c_void_p(mag_counts.ctypes.data), ctypes.c_void_p(gps_counts.ctypes.data), ctypes.c_double(h))
+        if not worker:
+            raise EstimatorError("BackgroundBank: could not start the worker thread")
+        self._worker = ctypes.c_void_p(worker)
+        for estimator in self.estimators:
+            estimator._stepping_bank = self
+
+    def publish(self, rows: int) -> None:
+        if self._worker is not None and _bank_library().fastrot_worker_publish(self._worker, rows) >= 0:
+            self.wait(rows)  # learn which instance and row
+            raise EstimatorError(self.failure)
+
+    def wait(self, rows: int) -> None:
+        """Until the rows below `rows` are stepped (publishing them first), or the worker stopped."""
+        if self._worker is not None:
+            self._settle(_bank_library().fastrot_worker_wait, ctypes.c_size_t(rows))
+
+    def stop(self, rows: int) -> None:
+        """Step the rows below `rows`, then end the thread (the estimators are the caller's again);
+        a refused step is left in `failure`. Does nothing once stopped."""
+        if self._worker is None:
+            return
+        library = _bank_library()
+        library.fastrot_worker_publish(self._worker, rows)
+        self._settle(library.fastrot_worker_stop)
+        self._worker = None
+        for estimator in self.estimators:
+            estimator._stepping_bank = None
+
+    def _settle(self, function, *arguments) -> None:
+        stepped, failed_row = ctypes.c_size_t(), ctypes.c_size_t()
+        failed = function(self._worker, *arguments, ctypes.byref(stepped), ctypes.byref(failed_row))
+        self.stepped_rows = stepped.value
+        if failed >= 0 and self.failure is None:
+            estimator = self.estimators[failed]
+            self.failed_row = failed_row.value
+            self.failure = estimator._failure(
+                f"DcmEstimator {estimator.slave.instanceName!r} step at t = {self._times[failed]:.6f} s "
+                f"with h = {self._h_value!r} failed (status {self._statuses[failed]})")
+
+    def step_buffer(self, *arguments, **keywords) -> None:
+        if self._worker is not None:
+            raise RuntimeError("BackgroundBank: its worker steps the estimators; publish rows instead")
+        super().step_buffer(*arguments, **keywords)
+
+    def close(self) -> None:
+        self.stop(self.stepped_rows)
+        super().close()

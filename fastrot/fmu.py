@@ -34,6 +34,7 @@ FMI_VERSIONS = (2, 3)
 # into processes that already have it (FIELD_NOTES).
 COMPILE_FLAGS = ("-std=c99", "-O2", "-fPIC", "-shared", "-fvisibility=hidden", "-Wall", "-Wextra")
 LINK_LIBRARIES = ("-lm",)
+BANK_LINK_LIBRARIES = ("-pthread",)  # the bank's worker thread
 
 _CORE_SOURCES = ("dcm_estimator.c", "dcm_estimator.h")
 _GLUE_SOURCES = ("model.c", "model.h", "fmu_variable.h")
@@ -165,14 +166,15 @@ def build_bank() -> Path:
     _, glue = _source_directories()
     source = glue / _BANK_SOURCE
     compiler = _compiler()
-    key = _build_key(2, compiler, [source])
+    key = _build_key(2, [*compiler, *BANK_LINK_LIBRARIES], [source])
     library = cache_directory() / "bank" / key / f"libfastrot_bank{fmpy.sharedLibraryExtension}"
     if library.is_file():
         return library
     library.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=library.parent) as staging:
         built = Path(staging) / library.name
-        command = [*compiler, *COMPILE_FLAGS, f"-I{_fmi_header_directory()}", str(source), "-o", str(built)]
+        command = [*compiler, *COMPILE_FLAGS, f"-I{_fmi_header_directory()}", str(source), "-o", str(built),
+                   *BANK_LINK_LIBRARIES]
         _run_compiler(command, "the estimator bank")
         _publish(built, library)
     return library

@@ -78,7 +78,7 @@ import socket
 import threading
 import time
 from pathlib import Path
-from typing import Iterable, Mapping
+from typing import Callable, Iterable, Mapping
 
 import numpy as np
 from pymavlink import mavutil
@@ -669,6 +669,7 @@ class Telemetry:
                 sink.set_heartbeat(_single("HEARTBEAT", _heartbeat_fields(armed=False), 0.0), sink_rates.pop("HEARTBEAT"))
             self._links.append(_Link(sink, sink_rates))
         self._columns: Mapping[str, np.ndarray] | None = None
+        self._wait_for_rows: Callable[[int], None] | None = None
         self._shadow_names: list[str] = []
         self._texts: list[str] = []  # for the next noted step
         self._next_due_s = -math.inf
@@ -676,10 +677,13 @@ class Telemetry:
         self._latest_time_s = -math.inf
         self._closed = False
 
-    def start(self, columns: Mapping[str, np.ndarray], shadow_names: Iterable[str] = ()) -> None:
+    def start(self, columns: Mapping[str, np.ndarray], shadow_names: Iterable[str] = (),
+              wait_for_rows: Callable[[int], None] | None = None) -> None:
         """The recorded columns `update`'s rows index (keys of docs/run-folder.md, `required_columns`),
         and the run's shadow estimators in order (the first two are reported as AHRS2 and AHRS3).
-        A recorder may go on filling the columns: a row is read when its messages are built."""
+        A recorder may go on filling the columns: a row is read when its messages are built, after
+        `wait_for_rows(n)` (if given) has returned for some n beyond it (the co-simulation's shadows
+        are recorded by a thread of their own, fastrot.estimator.BackgroundBank)."""
         names = [str(name) for name in shadow_names]
         missing = [key for key in required_columns(names) if key not in columns]
         if missing:
@@ -687,6 +691,7 @@ class Telemetry:
         if self._columns is not None:
             raise RuntimeError("telemetry: start() called twice")
         self._columns = columns
+        self._wait_for_rows = wait_for_rows
         self._shadow_names = names[:_REPORTED_SHADOWS]
         self._texts = [f"{label} = shadow {name}" for label, name in zip(("AHRS2", "AHRS3"), self._shadow_names)]
         for sink in self._sinks:
@@ -713,7 +718,7 @@ class Telemetry:
         for link in self._links:
             link.note(row, time_s, self._texts)
             if link.batch_is_full():
-                link.send(self._columns, self._epoch_us, self._shadow_names)
+                self._send(link)
         self._texts = []
         earliest_s = min((link.schedule.earliest_s() for link in self._links), default=math.inf)
         self._next_due_s = earliest_s - _TIME_TOLERANCE_S
@@ -725,7 +730,7 @@ class Telemetry:
         self._closed = True
         try:
             for link in self._links:
-                link.send(self._columns, self._epoch_us, self._shadow_names)
+                self._send(link)
         finally:
             last_time_s = max(self._latest_time_s, 0.0)
             for sink in self._sinks:
@@ -734,6 +739,11 @@ class Telemetry:
                 elif self._columns is not None:
                     sink.send(_single("HEARTBEAT", _heartbeat_fields(armed=False), last_time_s), self._epoch_us)
                 sink.close()
+
+    def _send(self, link: _Link) -> None:
+        if link.rows and self._wait_for_rows is not None:
+            self._wait_for_rows(link.rows[-1] + 1)
+        link.send(self._columns, self._epoch_us, self._shadow_names)
 
     def __enter__(self) -> "Telemetry":
         return self

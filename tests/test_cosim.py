@@ -15,6 +15,7 @@ from fastrot.cli import main
 from fastrot.metrics import attitude_error_deg
 from fastrot.runner import SENSOR_CSV_COLUMNS, run_scenario
 from fastrot.scenario import ScenarioError, load_scenario
+from fastrot.telemetry import DEFAULT_EPOCH_UNIX_S
 from test_fmu_behaviour import fmpy_simulate, quaternions
 
 TURNTABLE = """
@@ -257,16 +258,19 @@ def test_run_tlog_reads_back_with_mavlogdump_and_matches_the_run(turntable_run):
     _, out, _ = turntable_run
     mavlogdump = shutil.which("mavlogdump.py")
     command = [mavlogdump] if mavlogdump else [sys.executable, "-m", "pymavlink.tools.mavlogdump"]
-    completed = subprocess.run([*command, "--types", "ATTITUDE", "--format", "json", str(out / "telemetry.tlog")],
+    completed = subprocess.run([*command, "--types", "ATTITUDE,AHRS2", "--format", "json", str(out / "telemetry.tlog")],
                                capture_output=True, text=True, timeout=120)
     assert completed.returncode == 0, completed.stderr
     records = [json.loads(line) for line in completed.stdout.splitlines() if line.startswith("{")]
     series = np.load(out / "timeseries.npz")
-    assert len(records) == pytest.approx(50 * series["time"][-1], abs=2)  # 50 Hz log default
-    for record in records[1:]:
-        data = record["data"]
-        row = int(np.argmin(np.abs(series["time"] - data["time_boot_ms"] / 1000.0)))
-        np.testing.assert_allclose([data["roll"], data["pitch"], data["yaw"]], series["est_euler"][row], atol=1e-5)
+    # the estimate, and the shadow (stepped on a thread of its own) that AHRS2 carries
+    for kind, column in (("ATTITUDE", "est_euler"), ("AHRS2", "shadow__dcm_2010__euler")):
+        chosen = [record for record in records if record["meta"]["type"] == kind]
+        assert len(chosen) == pytest.approx(50 * series["time"][-1], abs=2)  # 50 Hz log default
+        for record in chosen[1:]:
+            data, time_s = record["data"], record["meta"]["timestamp"] - DEFAULT_EPOCH_UNIX_S  # the tlog's stamp
+            row = int(np.argmin(np.abs(series["time"] - time_s)))
+            np.testing.assert_allclose([data["roll"], data["pitch"], data["yaw"]], series[column][row], atol=1e-5)
 
 
 @pytest.mark.parametrize("signal_name", ["SIGINT", "SIGTERM"])

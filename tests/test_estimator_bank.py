@@ -6,7 +6,7 @@ import ctypes
 import numpy as np
 import pytest
 
-from fastrot.estimator import SAMPLE_INPUTS, Estimator, EstimatorBank, EstimatorError
+from fastrot.estimator import SAMPLE_INPUTS, BackgroundBank, Estimator, EstimatorBank, EstimatorError
 from test_fmu_streams import tumbling_stream
 
 STREAM = tumbling_stream(count=1500)
@@ -114,3 +114,83 @@ def test_bank_takes_fmi2_instances_of_one_binary_only(tmp_path):
     shutil.copyfile(fmu.build(2), other)
     with Estimator() as first, Estimator(fmu_path=other) as second, pytest.raises(ValueError, match="one FMU binary"):
         EstimatorBank([first, second])
+
+
+def recorded_tables(estimators, rows):
+    return [np.full((rows, estimator.outputs.size), np.nan) for estimator in estimators]
+
+
+def test_background_bank_records_what_the_bank_records():
+    """The shadows' thread steps the recorded rows as they are published, in uneven chunks, and
+    fills the same tables, to the bit, as the synchronous bank stepping one row at a time."""
+    rows = len(SAMPLES)
+    samples = np.ascontiguousarray(SAMPLES)
+    mag_counts, gps_counts = STREAM.mag_count.astype(np.int64), GPS_COUNT.astype(np.int64)
+    results = {}
+    for kind in (EstimatorBank, BackgroundBank):
+        estimators = [Estimator(parameters, instance_name=f"e{i}") for i, parameters in enumerate(PARAMETERS)]
+        try:
+            bank = kind(estimators)
+            tables = recorded_tables(estimators, rows)
+            bank.record_into(tables)
+            if kind is BackgroundBank:
+                bank.start(samples, mag_counts, gps_counts, STREAM.h)
+                with pytest.raises(RuntimeError, match="publish rows instead"):
+                    bank.step_buffer(ctypes.c_void_p(samples.ctypes.data), 0, STREAM.h)
+                for published in (1, 7, 7, 300, 301, 1000):
+                    bank.publish(published)
+                bank.wait(1000)
+                assert bank.stepped_rows == 1000
+                assert np.isnan(tables[0][1000:]).all()  # nothing beyond what was published
+                bank.stop(rows)
+                assert bank.stepped_rows == rows and bank.failure is None
+            else:
+                for row in range(rows):
+                    bank.step_buffer(ctypes.c_void_p(samples[row].ctypes.data), int(mag_counts[row]), STREAM.h,
+                                     int(gps_counts[row]), record_row=row)
+            bank.close()
+            results[kind] = (tables, [(e.time, e._last_counts, e.outputs.copy()) for e in estimators])
+        finally:
+            for estimator in estimators:
+                estimator.free()
+    (tables, handed_back), (expected_tables, expected_back) = results[BackgroundBank], results[EstimatorBank]
+    for table, expected in zip(tables, expected_tables):
+        np.testing.assert_array_equal(table, expected)
+    for (time, counts, outputs), (expected_time, expected_counts, expected_outputs) in zip(handed_back, expected_back):
+        assert time == expected_time and counts == expected_counts
+        np.testing.assert_array_equal(outputs, expected_outputs)
+
+
+def test_background_bank_names_a_refused_step_and_its_row():
+    estimators = [Estimator(instance_name="first"), Estimator(instance_name="second")]
+    try:
+        bank = BackgroundBank(estimators)
+        bank.record_into(recorded_tables(estimators, 100))
+        samples = np.ascontiguousarray(SAMPLES[:100])
+        counts = np.zeros(100, dtype=np.int64)
+        with pytest.raises(ValueError, match="int64"):
+            bank.start(samples, counts.astype(np.int32), counts, -1.0)
+        with pytest.raises(ValueError, match="13 inputs"):
+            bank.start(np.ascontiguousarray(samples[:, :5]), counts, counts, -1.0)
+        bank.start(samples, counts, counts, -1.0)  # every step is refused
+        bank.wait(5)  # returns: the worker has stopped at its first step
+        assert bank.failed_row == 0 and bank.stepped_rows == 0
+        with pytest.raises(EstimatorError, match="'first'.*h = -1.0"):
+            bank.publish(6)
+        bank.stop(100)
+        assert "'first'" in bank.failure
+        bank.close()
+    finally:
+        for estimator in estimators:
+            estimator.free()
+
+
+def test_freeing_an_estimator_stops_the_thread_that_steps_it_first():
+    estimators = [Estimator(instance_name="first")]
+    bank = BackgroundBank(estimators)
+    bank.record_into(recorded_tables(estimators, len(SAMPLES)))
+    bank.start(np.ascontiguousarray(SAMPLES), STREAM.mag_count.astype(np.int64), GPS_COUNT.astype(np.int64), STREAM.h)
+    bank.publish(len(SAMPLES))
+    estimators[0].free()  # without the stop, the thread would step a freed instance
+    assert bank.stepped_rows == len(SAMPLES) and bank.failure is None
+    bank.close()

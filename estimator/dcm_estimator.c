@@ -11,13 +11,15 @@
  *   3. spin rate |Omega| of the gain-corrected gyro Omega = gyroGain o gyro (no feedback terms:
  *      feeding the feedback into the boost would be positive feedback);
  *   4. roll-pitch error e_rp = d_meas x d_est (accelerometer against the DCM's bottom row), or,
- *      while the accelerometer's down vectors scatter, from the GPS velocity's change against the
- *      accelerometer integrated in estimated earth axes (fastrot's addition, gpsAiding);
+ *      while the accelerometer's down vectors scatter, or while calibrating with a "down" that is
+ *      mostly the centripetal model's at rates the GPS's delay allows, from the GPS velocity's
+ *      change against the accelerometer integrated in estimated earth axes (fastrot's addition,
+ *      gpsAiding);
  *   5. heading error e_yaw from the magnetometer, recomputed at each new sample and held; the
  *      sample is levelled with the accelerometer's down averaged over the last revolution
  *      (fastrot's addition, magLevelFromAccel);
  *   6. PI drift compensation: omega_P = boost (kp e), d omega_I/dt = ki e unless dizzy-proof
- *      frozen;
+ *      frozen (and for 1 / kp after a fast rotation);
  *   7. gyro gain calibration (Eq. 7), from the magnetometer's feedback alone while the
  *      accelerometer's down vectors scatter, at a rate that rises with the gain boost up to
  *      critical damping (fastrot's addition, gyroCalibrationBoost);
@@ -70,6 +72,9 @@
 /* Fixes come at whole multiples of their period, so a span can be gpsWindow exactly: this much
  * slack keeps the last bit of the clock (a sum of step sizes) from deciding which fix is used. */
 #define GPS_SPAN_SLACK 1e-9 /* s */
+/* The GPS reference stands in for a model-dominated accelerometer only while the proportional
+ * loop's gain times the reference's delay stays within this (see model_dominated). */
+#define MAX_GPS_DELAY_GAIN 0.25
 
 /* ------------------------------------------------------------------------------------------ */
 /* Small vector helpers on double[3].                                                          */
@@ -490,6 +495,34 @@ static void track_forward_acceleration(DcmState *state, const DcmParams *p, cons
     state->airspeedEstimate += h * (state->forwardAcceleration + 2.0 * error / tau);
 }
 
+/* 1 if the accelerometer's "down" is mostly the centripetal model's, |Omega x (V, 0, 0)| > g, and
+ * the proportional loop is slow enough to take the GPS reference's delay instead (take_gps_fix).
+ * The model's error then dominates the reference: it is the velocity's direction off body x
+ * (angle of attack, sideslip) times the rate, and the forward acceleration's, whose observer takes
+ * the airspeed's rate for the acceleration along body x, while at an angle of attack alpha under
+ * load the airspeed also changes by a_z sin(alpha). Measured in three_axis' loops (4 deg of alpha
+ * at 4-8 g, 50-100 deg/s): the compensated accelerometer 3 m/s^2 off along x on average, always
+ * about the pitch axis the same way, and clipping at its 8 g range for a second at each pull; the
+ * attitude error reached 12-16 deg in every loop, and Eq. 7, reading that reference's error as
+ * gyro error, moved the pitch gain by 1 % from loop to loop. The GPS reference needs no model, and
+ * the larger the flight's own acceleration, the larger the velocity change it compares. But it is
+ * old: its fixes span gpsWindow and arrive gpsLatency late, and a proportional loop of gain
+ * K = boost kp acting on a reference delayed by T keeps correcting what it has already corrected;
+ * so it is used only while K T stays within MAX_GPS_DELAY_GAIN (at the defaults, below 139 deg/s).
+ * Faster (a spin's entry; a fast roll, whose compensation spikes above g at its start) the
+ * instantaneous accelerometer is better: without the bound the rolling dive's peak error rose
+ * from 15.9 to 19.7 deg and three_axis' spin's from 18.9 to 25.0 deg. Measured in three_axis
+ * (pitch gain error after the loops): bound 0.15 -> +0.80 %, 0.2 -0.07 %, 0.25 0.00 %, 0.3
+ * 0.00 %, 0.35 -0.07 % but the spin's peak error 25.9 deg. */
+static int model_dominated(const DcmParams *p, const DcmInputs *in, const double omega[3],
+                           double boost) {
+    const double velocity[3] = {in->airspeed, 0.0, 0.0};
+    double centripetal[3];
+    cross3(omega, velocity, centripetal);
+    const double delay_gain = boost * p->kpRollPitch * (p->gpsLatency + p->gpsWindow);
+    return norm3(centripetal) > STANDARD_GRAVITY && delay_gain <= MAX_GPS_DELAY_GAIN;
+}
+
 /* Measured "down" in body axes from the accelerometer: d_meas = -a/|a| with the flight's own
  * acceleration removed, a = accel - Omega x (V, 0, 0) - (dV/dt, 0, 0): flying at airspeed V
  * along the body x axis, turning at Omega and speeding up at dV/dt, the accelerometer feels the
@@ -635,7 +668,9 @@ static int force_total_at(const DcmState *state, double when, double total[3]) {
  * in earth axes); its vertical part, a heading error seen only while the plane accelerates
  * sideways, is dropped, so that the heading stays the magnetometer's. e is held until the next
  * fix. It replaces the accelerometer's e_rp only while that one is known to be far off: while
- * the accelerometer's down vectors scatter over a revolution (revolution_down), and e is fresh.
+ * the accelerometer's down vectors scatter over a revolution (revolution_down), or, during the
+ * gyro calibration, while its "down" is mostly the centripetal model's (model_dominated); and e
+ * is fresh.
  * Elsewhere the accelerometer is better: at 560 deg/s of roll, where (V, 0, 0) holds, the GPS
  * reference, 0.4 s old on average and held for a quarter second, raised the rolling dive's peak
  * error from 15.9 to 26.5 deg. Each fix is taken at its measurement instant, gpsLatency before
@@ -816,8 +851,15 @@ DcmStatus dcm_step(DcmState *state, const DcmParams *p, const DcmInputs *in, dou
     double down_measured[3];
     track_forward_acceleration(state, p, in, h);
     if (new_gps_fix) take_gps_fix(state, p, in);
-    /* the GPS reference stands in for a scattered accelerometer (take_gps_fix) */
-    const int gps_reference = p->gpsAiding && state->haveGpsError && state->accelScattered &&
+    /* The GPS reference stands in for a scattered accelerometer (take_gps_fix), and, while Eq. 7
+     * calibrates, for one whose "down" is mostly the centripetal model's (model_dominated): there
+     * the model's error would be read as gyro error. Outside calibration the accelerometer keeps
+     * the attitude: in the rolling dive's 2-4 g pull-out (30 deg/s) the GPS reference raised the
+     * error in the 10 s after the roll from 1.64 to 2.07 deg (seed 2; above the 2.0 deg bound on 6
+     * of seeds 1-8). */
+    const int accel_off = state->accelScattered ||
+                          (calibrating && model_dominated(p, in, omega_gyro, boost));
+    const int gps_reference = p->gpsAiding && state->haveGpsError && accel_off &&
                               state->time - state->gpsErrorTime <= GPS_REFERENCE_LIFETIME;
     if (gps_reference) times_transposed(state->R, state->gpsErrorEarth, e_rp); /* in body axes */
     if (measured_down(state, in, omega_gyro, down_measured)) {
@@ -857,8 +899,20 @@ DcmStatus dcm_step(DcmState *state, const DcmParams *p, const DcmInputs *in, dou
         theta[i] += (omega_P[i] + state->omegaI[i]) * h;
     }
     /* Dizzy-proof: above spinRateLimit the drift controller cannot lock onto the rotating error
-     * (Eq. 5, 6), so the integrators hold instead of precessing. */
-    if (!frozen) {
+     * (Eq. 5, 6), so the integrators hold instead of precessing. They keep holding for one time
+     * constant of the proportional loop (1 / kp, the slower of the two) after the rotation has
+     * slowed, while that loop removes the error the rotation left: that error is the rotation's
+     * (gain and reference errors), not a drift, and integrated it is learnt as one. Measured in
+     * three_axis, where each loop was dived out of with a 5-10 deg error: the pitch drift estimate
+     * rose from 0.05 to 0.56 deg/s over five loops (the gyro's bias walks 0.002 deg/s/sqrt(s)),
+     * and at the loops' 73 deg/s Eq. 7 took that for 0.8 % of gain error; with the hold the pitch
+     * gain ends 0.00 % off instead of -0.67 %. */
+    if (frozen) {
+        const double kp = fmin(p->kpRollPitch, p->kpYaw);
+        state->integratorsHeldUntil = state->time + (kp > 0.0 ? 1.0 / kp : 0.0);
+    }
+    const int held = frozen || (p->dizzyProof && state->time < state->integratorsHeldUntil);
+    if (!held) {
         for (int i = 0; i < 3; ++i)
             state->omegaI[i] += h * (p->kiRollPitch * e_rp[i] + p->kiYaw * e_yaw[i]);
     }
@@ -910,7 +964,7 @@ DcmStatus dcm_step(DcmState *state, const DcmParams *p, const DcmInputs *in, dou
     memcpy(out->feedback, omega_P, sizeof out->feedback);
     out->spinRate = spin_rate;
     out->gainBoost = boost;
-    out->integratorsFrozen = frozen;
+    out->integratorsFrozen = held;
     out->calibrating = calibrating;
     out->errorRollPitch = norm3(e_rp);
     out->errorYaw = fabs(state->yawErrorEarth);

@@ -70,7 +70,7 @@ typedef struct {
     double feedback[3];       /* proportional term omega_P, rad/s                   */
     double spinRate;          /* |gain-corrected gyro|, rad/s                       */
     double gainBoost;         /* kp multiplier in use                               */
-    int integratorsFrozen;    /* 1 while the dizzy-proof freeze is active           */
+    int integratorsFrozen;    /* 1 while the dizzy-proof freeze (or its hold) is on */
     int calibrating;          /* 1 while the gyro gains are being updated           */
     double errorRollPitch;    /* |e_rp|, rad                                        */
     double errorYaw;          /* |e_yaw|, rad                                       */
@@ -129,6 +129,7 @@ typedef struct {
     double gpsErrorEarth[3];  /* held roll-pitch error from the GPS, earth axes (z = 0)           */
     double gpsErrorTime;      /* s, when it was formed                                            */
     int haveGpsError;
+    double integratorsHeldUntil; /* s, the integrators hold until then after a fast rotation     */
     int historyHead;          /* index of the newest entry  */
     int historyCount;         /* number of valid entries    */
     DcmOutputs out;           /* outputs of the last step   */

@@ -15,8 +15,10 @@ from fastrot.estimator import SAMPLE_INPUTS, SAMPLE_INPUTS_WITHOUT_GPS, Estimato
 from test_fmu_streams import tumbling_stream
 
 STREAM = tumbling_stream(count=2000)
-# Every extension switched on and the gains high enough that every state variable moves.
-PARAMETERS = {"kiRollPitch": 0.05, "kiYaw": 0.05, "gyroCalibrationMinRate": 1.0, "magLatency": 0.0123}
+# Every extension switched on and the gains high enough that every state variable moves (the
+# integrators hold for 1 / kp after the stream's rotation slows at 5 s: 2 s here).
+PARAMETERS = {"kpRollPitch": 0.5, "kpYaw": 0.5, "kiRollPitch": 0.05, "kiYaw": 0.05, "gyroCalibrationMinRate": 1.0,
+              "magLatency": 0.0123}
 
 
 def assert_same_run(first: dict, second: dict):

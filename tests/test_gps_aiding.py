@@ -1,6 +1,7 @@
 """gpsAiding: while the accelerometer's down vectors scatter over a revolution (a spin, where the
-centripetal model omega x (V, 0, 0) is far off), the roll-pitch reference comes from the GPS
-velocity's change against the accelerometer integrated in estimated earth axes.
+centripetal model omega x (V, 0, 0) is far off), and while the gyro calibration runs on a "down"
+that is mostly that model's (a loop), the roll-pitch reference comes from the GPS velocity's change
+against the accelerometer integrated in estimated earth axes.
 
 The streams are exact (rigid motion, perfect sensors), so the only errors are the estimator's.
 """
@@ -154,3 +155,54 @@ def test_fmpy_simulate_takes_the_gps_inputs(fmi_version, tmp_path):
         unaided = estimator.run(samples[: count - 1], mag_count[: count - 1], H, gps_count[: count - 1])["q"]
     np.testing.assert_allclose(simulated[1:], aided, rtol=0, atol=1e-9)
     assert np.abs(aided[-1] - unaided[-1]).max() > 0.01
+
+
+def pitch_loops(angle_of_attack_deg: float = 4.0):
+    """Level flight at 30 m/s for 5 s, then loops at a steady 70 deg/s with the nose 4 deg above
+    the velocity (as a glider's loops need lift): omega x (V, 0, 0) is 37 m/s^2, more than g, and
+    misses omega x (0, 0, V sin 4 deg), 2.6 m/s^2, all round the loop. Samples as stream()'s."""
+    speed, rate, start = 30.0, math.radians(70.0), 5.0
+    alpha = math.radians(angle_of_attack_deg)
+    time = np.arange(int(round(30.0 / H))) * H
+    count = time.size
+
+    def path(at):  # flight-path angle, velocity and acceleration (NED) at times `at`
+        gamma = rate * np.clip(at - start, 0.0, None)
+        turning = (at > start)[:, None]
+        velocity = speed * np.column_stack((np.cos(gamma), np.zeros(at.size), -np.sin(gamma)))
+        acceleration = turning * speed * rate * np.column_stack((-np.sin(gamma), np.zeros(at.size), -np.cos(gamma)))
+        return gamma, velocity, acceleration
+
+    def pitched(angles):  # body -> NED for a pure pitch
+        rotations = np.zeros((angles.size, 3, 3))
+        rotations[:, 0, 0] = rotations[:, 2, 2] = np.cos(angles)
+        rotations[:, 0, 2], rotations[:, 2, 0] = np.sin(angles), -np.sin(angles)
+        rotations[:, 1, 1] = 1.0
+        return rotations
+
+    gamma, _, acceleration = path(time)
+    attitude = pitched(gamma + alpha)
+    gyro = np.column_stack((np.zeros(count), np.where(time >= start, rate, 0.0), np.zeros(count)))
+    accel = np.einsum("nji,nj->ni", attitude, acceleration - np.array([0.0, 0.0, STANDARD_GRAVITY]))
+    mag = np.einsum("nji,j->ni", attitude, FIELD_NED)
+    mag_count = (np.arange(count) // 50).astype(np.int32)
+    gps_count = (np.arange(count) // 50 + 1).astype(np.int32)
+    _, gps_velocity, _ = path((gps_count - 1) * 50 * H - 0.1)
+    samples = np.hstack((gyro, accel, mag, np.full((count, 1), speed), gps_velocity))
+    after = pitched(path(time + H)[0] + alpha)
+    return samples, mag_count, gps_count, time, after
+
+
+def test_while_calibrating_in_loops_the_gps_reference_stands_in_for_the_model():
+    """In the loops the accelerometer's down does not scatter (it agrees with itself all round), but
+    it is mostly the centripetal model's, and that model's error is the angle of attack times the
+    rate: read by Eq. 7 as gyro error. While the calibration runs, the GPS reference takes over;
+    without the calibration the accelerometer keeps the attitude, as in the turn above."""
+    case = pitch_loops()
+    calibrating = {"gyroCalibration": True}
+    accelerometer = settled_error_deg(case, {**calibrating, "gpsAiding": False})
+    aided = settled_error_deg(case, {**calibrating, "gpsAiding": True})
+    assert accelerometer.mean() > 1.5
+    assert aided.mean() < 0.3 * accelerometer.mean()
+    np.testing.assert_array_equal(settled_error_deg(case, {"gpsAiding": True}),
+                                  settled_error_deg(case, {"gpsAiding": False}))

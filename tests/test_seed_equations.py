@@ -126,6 +126,30 @@ def test_figures_1_and_8_dizzy_after_a_long_spin(dizzy_proof):
         assert worst_at_rest > 10.0
 
 
+@pytest.mark.parametrize("dizzy_proof", [False, True])
+def test_integrators_hold_for_one_time_constant_after_a_fast_rotation(dizzy_proof):
+    """fastrot's addition to dizzy-proofing: after the spin slows below spinRateLimit the
+    integrators keep holding for 1 / kp, while the proportional loop removes the error the spin
+    left (the tilt's Eq. 3 offset here), so that it is not learnt as a drift."""
+    spin = math.radians(100.0)
+    # up in 1 s, hold to 10 s, coast to rest in 1 s (below 20 deg/s from 10.8 s), then at rest
+    stream = turntable_stream([0.0, 1.0, 10.0, 11.0], [0.0, spin, spin, 0.0], 25.0, 200.0, tilt=TILT)
+    result = run(stream, kiRollPitch=0.0087, dizzyProof=dizzy_proof)
+    frozen, drift = result["integrators_frozen"].astype(bool), result["gyro_drift"]
+    slowed = stream.time[np.flatnonzero(stream.rate > math.radians(20.0))[-1] + 1]
+    held_until = slowed + 1.0 / DCM_2010["kpRollPitch"]
+    if not dizzy_proof:
+        assert not frozen.any()
+        assert np.abs(drift[stream.time <= 10.0]).max() > 1e-5  # the spin's precessing error, stored
+        return
+    during = (stream.time > 2.0) & (stream.time < held_until - 0.01)
+    assert frozen[during].all()
+    assert np.array_equal(drift[during], np.broadcast_to(drift[during][0], drift[during].shape))
+    after = stream.time > held_until + 0.01
+    assert not frozen[after].any()
+    assert np.abs(drift[after][-1] - drift[during][-1]).max() > 1e-5  # and integrate again
+
+
 def test_variable_gain_holds_heading_at_500_dps_with_scale_error():
     """500 deg/s with a +5 % yaw-gyro scale error (25 deg/s of gyro error). The sine-form heading
     feedback gives at most kpYaw = 0.15 rad/s of correction: the heading slips. Boosted x10, the

@@ -22,7 +22,9 @@
  *      frozen (and for 1 / kp after a fast rotation);
  *   7. gyro gain calibration (Eq. 7), from the magnetometer's feedback alone while the
  *      accelerometer's down vectors scatter, at a rate that rises with the gain boost up to
- *      critical damping (fastrot's addition, gyroCalibrationBoost);
+ *      critical damping (fastrot's addition, gyroCalibrationBoost); only the feedback's part
+ *      along the rotation axis is read, and spread over the axes as a least-squares step that
+ *      remembers which combinations of gains earlier rotations measured (calibrate_gains);
  *   8. rotation update R <- R U(theta), theta = (Omega + omega_P + omega_I) h (Eq. 8 / Eq. 9 /
  *      exact), then renormalisation; the gyro part of theta carries the rate's trend over the
  *      step (see gyro_angle);
@@ -75,6 +77,9 @@
 /* The GPS reference stands in for a model-dominated accelerometer only while the proportional
  * loop's gain times the reference's delay stays within this (see model_dominated). */
 #define MAX_GPS_DELAY_GAIN 0.25
+/* How long the gyro calibration remembers which combination of gain errors a rotation measured
+ * (calibrate_gains): minutes, the time scale on which scale factors drift with temperature. */
+#define GAIN_MEMORY_TIME 300.0 /* s */
 
 /* ------------------------------------------------------------------------------------------ */
 /* Small vector helpers on double[3].                                                          */
@@ -389,6 +394,7 @@ void dcm_reset(DcmState *state) {
     for (int i = 0; i < 3; ++i) {
         state->R[i][i] = 1.0;
         state->gyroGain[i] = 1.0;
+        state->gainCovariance[i][i] = 1.0;
     }
     state->out.gainBoost = 1.0;
     write_attitude_outputs(state);
@@ -796,6 +802,60 @@ static double calibration_rate(const DcmParams *p, double boost) {
     return fmax(fixed, 0.25 * boost * fmin(p->kpRollPitch, p->kpYaw));
 }
 
+/* Eq. 7 reads the proportional feedback P as the gyro error. That holds only along the rotation
+ * axis n: in body axes the attitude error obeys theta' = -(gyro error) - P - Omega x theta, so
+ * across the axis P settles at the gyro error less Omega x theta, and any bias of the references
+ * across the axis (a body-fixed accelerometer offset, the GPS reference's own errors) holds a
+ * theta that Omega x theta turns into |Omega| theta of apparent gyro error: in three_axis's spin
+ * (250 deg/s) the 1.5 deg power-up tilt alone moved the roll and yaw gains by 1.2 and 1.1 %.
+ * Along n, Omega x theta has no component, and P . n / |Omega| measures y = a . delta, the gain
+ * errors delta weighted by a = (n_x^2, n_y^2, n_z^2): one equation for all the axes that share
+ * the rotation. It is spread over them as a recursive least-squares step, along C a, where C
+ * (gainCovariance) says which combinations of gain errors earlier rotations have measured, and
+ * scaled so that a . step = r h y: the loop it closes with P along n stays the critically damped
+ * one of calibration_rate, whatever the axis (Eq. 7's n_i P_i slows it by sum n_i^4: 0.51 in
+ * three_axis's spin). C then records the direction a as measured, at the same rate r, but only
+ * with a trusted reference: the magnetometer-only fallback (trusted = 0) steps the gains without
+ * recording, so a later rotation does not build on it. A rotation about one body axis (C
+ * diagonal) moves that axis' gain alone, as Eq. 7 does; a spin about a tilted axis, which cannot
+ * tell the roll gain from the yaw gain, leaves the two correlated in C, and a later roll that
+ * calibrates the roll gain corrects the yaw gain with it (three_axis, seed 15: the yaw gain ends
+ * 1.73 % off with Eq. 7, 0.60 % with this step and C = I, 0.13 % with C; seeds 0-4: 0.08-0.21 %).
+ * (fastrot's addition, not in the seed or MatrixPilot; found and measured by a helper.) */
+static void calibrate_gains(DcmState *state, const DcmParams *p, const double omega_gyro[3],
+                            double spin_rate, const double feedback[3], double rh, int trusted) {
+    double a[3], Ca[3];
+    double along = 0.0;
+    for (int i = 0; i < 3; ++i) {
+        const double axis = omega_gyro[i] / spin_rate;
+        a[i] = axis * axis;
+        along += axis * feedback[i];
+    }
+    times(state->gainCovariance, a, Ca);
+    const double aCa = dot3(a, Ca); /* > 0: C is positive definite */
+    const double y = along / spin_rate;
+    for (int i = 0; i < 3; ++i) {
+        state->gyroGain[i] = clamp(state->gyroGain[i] + rh * Ca[i] * y / aCa, 1.0 - p->gyroGainLimit,
+                                   1.0 + p->gyroGainLimit);
+    }
+    if (!trusted) return;
+    /* a rank-one downdate by at most half of C a a^T C / a^T C a: C stays positive definite */
+    const double downdate = fmin(rh, 0.5) / aCa;
+    for (int i = 0; i < 3; ++i) {
+        for (int j = 0; j < 3; ++j) state->gainCovariance[i][j] -= downdate * Ca[i] * Ca[j];
+    }
+}
+
+/* What a rotation told the calibration fades over GAIN_MEMORY_TIME: C relaxes towards I, so a
+ * combination measured long ago is learnt again like a new one. */
+static void age_gain_information(DcmState *state, double h) {
+    const double fade = fmin(h / GAIN_MEMORY_TIME, 1.0);
+    for (int i = 0; i < 3; ++i) {
+        for (int j = 0; j < 3; ++j)
+            state->gainCovariance[i][j] += fade * ((i == j ? 1.0 : 0.0) - state->gainCovariance[i][j]);
+    }
+}
+
 /* ------------------------------------------------------------------------------------------ */
 /* The step.                                                                                   */
 
@@ -917,24 +977,20 @@ DcmStatus dcm_step(DcmState *state, const DcmParams *p, const DcmInputs *in, dou
             state->omegaI[i] += h * (p->kiRollPitch * e_rp[i] + p->kiYaw * e_yaw[i]);
     }
 
-    /* Gyro gain calibration, Eq. 7: the proportional feedback settles at the gyro error, so
-     * n_i P_i / |Omega| is the gain error of axis i; integrate it with time constant tau. That
-     * holds only for feedback from a right reference: while the accelerometer's down vectors
-     * scatter over a revolution (revolution_down, judged at each magnetometer sample) only the
-     * magnetometer's part of P is used. In a spin at 45 deg angle of attack the whole of P drove
-     * the yaw gain onto its -10 % clamp and the roll gain the wrong way; the magnetometer's part
-     * alone, about the vertical spin axis, calibrates the yaw gain to 0.2 % (three_axis). With the
-     * GPS reference in use, P is the whole of it again. */
+    /* Gyro gain calibration, Eq. 7 (calibrate_gains). Its feedback has to come from a right
+     * reference: while the accelerometer's down vectors scatter over a revolution
+     * (revolution_down, judged at each magnetometer sample) only the magnetometer's part of P is
+     * used. In a spin at 45 deg angle of attack the whole of P drove the yaw gain onto its -10 %
+     * clamp and the roll gain the wrong way; the magnetometer's part alone, about the vertical
+     * spin axis, calibrates the yaw gain to 0.2 % (three_axis). With the GPS reference in use, P
+     * is the whole of it again. */
+    age_gain_information(state, h);
     if (calibrating) {
-        const double rate = calibration_rate(p, boost);
-        for (int i = 0; i < 3; ++i) {
-            const double axis = omega_gyro[i] / spin_rate;
-            const double feedback = state->accelScattered && !gps_reference ? boost * p->kpYaw * e_yaw[i]
-                                                                             : omega_P[i];
-            const double gain_error = axis * feedback / spin_rate;
-            state->gyroGain[i] = clamp(state->gyroGain[i] + h * rate * gain_error,
-                                       1.0 - p->gyroGainLimit, 1.0 + p->gyroGainLimit);
-        }
+        const int magnetometer_only = state->accelScattered && !gps_reference;
+        double feedback[3];
+        for (int i = 0; i < 3; ++i) feedback[i] = magnetometer_only ? boost * p->kpYaw * e_yaw[i] : omega_P[i];
+        calibrate_gains(state, p, omega_gyro, spin_rate, feedback, calibration_rate(p, boost) * h,
+                        !magnetometer_only);
     }
 
     /* The GPS reference's integral of R accel over the step (take_gps_fix), with the attitude at

@@ -100,6 +100,8 @@ typedef struct {
     double time;              /* s since instantiation (sum of h, rejected samples included)      */
     double R[3][3];           /* body -> NED                                                      */
     double gyroGain[3];
+    double gainCovariance[3][3]; /* how well each combination of gain errors is known (I: not at
+                                    all; see calibrate_gains)                                     */
     double omegaI[3];         /* integral feedback, rad/s                                         */
     double yawErrorEarth;     /* held heading error (sine form) about the earth vertical          */
     double previousGyro[3];   /* raw gyro of the last accepted sample, for the rate trend         */

@@ -173,7 +173,7 @@ _OUTPUTS = [
     _real_output("gainBoost", "1", "Multiplier on the proportional gains in use"),
     _real_output("errorRollPitch", "rad", "Magnitude of the roll-pitch error e_rp"),
     _real_output("errorYaw", "rad", "Magnitude of the heading error e_yaw"),
-    _boolean_output("integratorsFrozen", "The dizzy-proof integrator freeze is active"),
+    _boolean_output("integratorsFrozen", "The dizzy-proof integrator freeze is active (or its hold of 1/kp after a fast rotation)"),
     _boolean_output("calibrating", "The gyro gains are being updated"),
     Variable("rejectedSamples", "Integer", "output", "rejectedSamples", None, C_INT32,
              "Number of samples rejected as non-finite or implausible"),

@@ -15,14 +15,12 @@ SCENARIOS = sorted((Path(__file__).resolve().parent.parent / "scenarios").glob("
 #: scenario name -> why its thresholds are not met (measured; see the issue notes)
 KNOWN_FAILURES: dict[str, str] = {
     "three_axis": (
-        "measured (seed 15): the roll gain calibrates (0.01 %), the yaw and pitch gains do not: the yaw gain ends "
-        "1.9 % off: in the spin the estimate keeps a steady ~4 deg attitude error its references do not see, and "
-        "the feedback P settles at the gyro error minus Omega x theta (measured to 0.02 rad/s), so a 1 deg reference "
-        "bias reads as 1.7 % of gyro error to Eq. 7; the along-axis part of P alone gives one equation for two gains "
-        "(z 0.79 %, measured); the shadow no_gps_aiding ends it at 0.08 %; the pitch gain after the loops is 0.53 % off and wanders (about +-1 % over "
-        "the five rounds), because the loops turn at 60-70 deg/s with a x1.5 boost and lift-induced compensation "
-        "errors (omega x (V,0,0) with V off body x; with the true air velocity vector the residual is 0.2 m/s^2). "
-        "On seeds 0-4 the final pitch gain is 0.40-0.50 % off and the yaw gain 1.61-2.04 %"
+        "measured (seed 15): all three gains end calibrated (roll 0.00 %, pitch 0.04 %, yaw 0.13 %; seeds 0-4 "
+        "within 0.04, 0.07 and 0.21 %), but the yaw gain at the end of the spin is 1.0 % off (seeds 0-4: "
+        "0.9-1.2 %), not 0.1 %: the spin turns about an axis 43 deg from body z, and a rotation about n measures "
+        "only a . delta (a = n o n), one equation for the roll and the yaw gain, which Eq. 7 drives to zero "
+        "(roll +1.3 %, yaw -1.0 %); the later roll pins both. Flown roll first, the spin was a 400 deg/s one "
+        "about an axis 27 deg from body x and left the yaw gain 1.15 % off"
     ),
 }
 

@@ -19,8 +19,8 @@ KNOWN_FAILURES: dict[str, str] = {
         "within 0.04, 0.07 and 0.21 %), but the yaw gain at the end of the spin is 1.0 % off (seeds 0-4: "
         "0.9-1.2 %), not 0.1 %: the spin turns about an axis 43 deg from body z, and a rotation about n measures "
         "only a . delta (a = n o n), one equation for the roll and the yaw gain, which Eq. 7 drives to zero "
-        "(roll +1.3 %, yaw -1.0 %); the later roll pins both. Flown roll first, the spin was a 400 deg/s one "
-        "about an axis 27 deg from body x and left the yaw gain 1.15 % off"
+        "(roll +1.3 %, yaw -1.0 %); the later roll pins both. Flown roll first and entered at the same height, "
+        "the spin leaves the yaw gain 0.44 % off and its entry pushes the calibrated roll gain to +0.40 %"
     ),
 }
 

@@ -36,6 +36,7 @@ from fastrot.telemetry import (
     orthonormality_error,
     quaternion_from_dcm,
     replay,
+    required_columns,
 )
 
 EPOCH_UNIX_S = 1_500_000_000.0
@@ -722,3 +723,16 @@ def test_the_same_run_gives_the_same_tlog(tmp_path):
         telemetry.close()
         contents.append(path.read_bytes())
     assert len(contents[0]) > 10_000 and contents[0] == contents[1]
+
+
+def test_the_telemetry_benchmark_feeds_every_column_telemetry_reads():
+    """benchmarks/bench_telemetry.py builds its own columns; a column telemetry starts to read must
+    reach it too (GPS_RAW_INT's did not, and the benchmark stopped with a KeyError)."""
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_telemetry.py"
+    spec = importlib.util.spec_from_file_location("bench_telemetry", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    columns = bench.recorded_columns(10)
+    assert not [key for key in required_columns(bench.SHADOWS) if key not in columns]

@@ -174,6 +174,10 @@ class _PhaseClock:
         return True
 
 
+def _error_reason(error: Exception, time_s: float) -> str:
+    return f"{type(error).__name__} at t = {time_s:.3f} s: {error}"
+
+
 def simulate(
     scenario: Scenario,
     fly_on: str | None = None,
@@ -188,7 +192,7 @@ def simulate(
     was recorded so far.
     """
     from fastrot.controller import Controller
-    from fastrot.estimator import BackgroundBank, Estimator, EstimatorBank
+    from fastrot.estimator import BackgroundBank, Estimator, EstimatorBank, EstimatorError
     from fastrot.sensors import SensorModel
 
     fly_on = fly_on or scenario.fly_on
@@ -303,7 +307,7 @@ def simulate(
     except KeyboardInterrupt as interrupt:  # Ctrl-C, or the CLI's SIGTERM handler
         status, reason = Status.INTERRUPTED, f"interrupted ({interrupt or 'Ctrl-C'}) at t = {k * imu_dt:.3f} s"
     except Exception as error:  # a run never loses its data: record why it ended instead
-        status, reason = Status.ERROR, f"{type(error).__name__} at t = {k * imu_dt:.3f} s: {error}"
+        status, reason = Status.ERROR, _error_reason(error, k * imu_dt)
     finally:
         if shadow_bank is not None:
             shadow_bank.stop(recorder.count)  # every recorded row gets its shadow estimates
@@ -317,7 +321,7 @@ def simulate(
         # a shadow refused a step: the run ends where it did, as if the loop had stopped there
         recorder.count = min(recorder.count, shadow_bank.failed_row)
         if status != Status.ERROR:
-            status, reason = Status.ERROR, f"EstimatorError at t = {shadow_bank.failed_row * imu_dt:.3f} s: {shadow_bank.failure}"
+            status, reason = Status.ERROR, _error_reason(EstimatorError(shadow_bank.failure), shadow_bank.failed_row * imu_dt)
 
     series = recorder.series()
     series["phase_names"] = np.array([phase.name for phase in scenario.phases])

@@ -573,12 +573,16 @@ class EstimatorBank:
                             self._have_counts, self._last_counts, self._outputs, self._records,
                             ctypes.c_size_t(record_row), values_pointer, counts, h_argument, self._statuses)
         if failed >= 0:
-            estimator = self.estimators[failed]
-            raise EstimatorError(estimator._failure(
-                f"DcmEstimator {estimator.slave.instanceName!r} step at t = {self._times[failed]:.6f} s "
-                f"with h = {h!r} failed (status {self._statuses[failed]})"))
+            raise EstimatorError(self._step_failure(failed, h))
         if failed == -2:
             raise EstimatorError("EstimatorBank: more Boolean or Integer outputs than fmi2_bank.c holds")
+
+    def _step_failure(self, index: int, h: float) -> str:
+        """What to say of estimator `index`'s refused step (its own log line included)."""
+        estimator = self.estimators[index]
+        return estimator._failure(
+            f"DcmEstimator {estimator.slave.instanceName!r} step at t = {self._times[index]:.6f} s "
+            f"with h = {h!r} failed (status {self._statuses[index]})")
 
     def close(self) -> None:
         """Hand each estimator its time and sample counters back."""
@@ -586,7 +590,6 @@ class EstimatorBank:
             estimator.time = self._times[index]
             if self._have_counts[index]:
                 estimator._last_counts = tuple(self._last_counts[index])
-
 
 
 class BackgroundBank(EstimatorBank):
@@ -667,11 +670,8 @@ class BackgroundBank(EstimatorBank):
         failed = function(self._worker, *arguments, ctypes.byref(stepped), ctypes.byref(failed_row))
         self.stepped_rows = stepped.value
         if failed >= 0 and self.failure is None:
-            estimator = self.estimators[failed]
             self.failed_row = failed_row.value
-            self.failure = estimator._failure(
-                f"DcmEstimator {estimator.slave.instanceName!r} step at t = {self._times[failed]:.6f} s "
-                f"with h = {self._h_value!r} failed (status {self._statuses[failed]})")
+            self.failure = self._step_failure(failed, self._h_value)
 
     def step_buffer(self, *arguments, **keywords) -> None:
         if self._worker is not None:

@@ -163,6 +163,19 @@ def test_exception_or_ctrl_c_still_writes_the_run(tmp_path, monkeypatch, failure
     assert (tmp_path / "out" / "telemetry.tlog").stat().st_size > 0
 
 
+def test_a_shadow_that_refuses_a_step_ends_the_run_there(tmp_path, monkeypatch):
+    """The shadows step on a thread of their own; a step one of them refuses still ends the run,
+    with a reason naming it, and no row after it (here every step is refused: h < 0)."""
+    from fastrot.estimator import BackgroundBank
+
+    original = BackgroundBank.start
+    monkeypatch.setattr(BackgroundBank, "start", lambda self, samples, mags, fixes, h: original(self, samples, mags, fixes, -h))
+    result = cosim.simulate(load_scenario(scenario_file(tmp_path, TURNTABLE)))
+    assert result.status == "error"
+    assert "EstimatorError" in result.reason and "'dcm_2010'" in result.reason and "failed" in result.reason
+    assert result.steps == 0
+
+
 def test_cli_names_the_file_and_key_of_a_bad_scenario(tmp_path, capsys):
     path = scenario_file(tmp_path, TURNTABLE.replace("[sensors]", "[sensors]\ngyro_scale_percent = [1, 2, 3]"))
     assert main(["run", str(path), "--out", str(tmp_path / "out")]) == 2

@@ -45,8 +45,6 @@ import bisect
 import math
 import numbers
 
-import numpy as np
-
 from fastrot.plant import STANDARD_GRAVITY, Plant, PlantStatus
 
 EARTH_ROTATION_RATE = 7.2921150e-5  # rad/s, sidereal (IERS / WGS 84 value)
@@ -84,8 +82,8 @@ class PiecewiseLinearProfile:
         width = self.times[index + 1] - self.times[index]
         return index, self.values[index], (self.values[index + 1] - self.values[index]) / width
 
-    def _integral_from_first(self, time: float) -> float:
-        index, start_value, slope = self._segment(time)
+    def _integral_from_first(self, time: float, segment: tuple[int, float, float] | None = None) -> float:
+        index, start_value, slope = self._segment(time) if segment is None else segment
         if index < 0:
             return 0.0 if not self.times else start_value * (time - self.times[0])
         elapsed = time - self.times[index]
@@ -93,9 +91,10 @@ class PiecewiseLinearProfile:
 
     def evaluate(self, time: float) -> tuple[float, float, float]:
         """(value, slope, integral from t = 0) at `time`."""
-        index, start_value, slope = self._segment(time)
+        segment = self._segment(time)
+        index, start_value, slope = segment
         value = start_value if index < 0 else start_value + slope * (time - self.times[index])
-        return value, slope, self._integral_from_first(time) - self._integral_at_zero
+        return value, slope, self._integral_from_first(time, segment) - self._integral_at_zero
 
 
 def _profile_from_entries(key: str, entries, value_key: str, scale: float) -> PiecewiseLinearProfile:
@@ -124,21 +123,6 @@ def _finite(key: str, value) -> float:
     if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value):
         raise ValueError(f"{key}: expected a finite number, got {value!r}")
     return float(value)
-
-
-def _rot_x(angle: float) -> np.ndarray:
-    c, s = math.cos(angle), math.sin(angle)
-    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
-
-
-def _rot_y(angle: float) -> np.ndarray:
-    c, s = math.cos(angle), math.sin(angle)
-    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
-
-
-def _rot_z(angle: float) -> np.ndarray:
-    c, s = math.cos(angle), math.sin(angle)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 # key -> default; keys in SI unless the suffix says otherwise
@@ -186,12 +170,14 @@ class Turntable(Plant):
         def angle(key: str) -> float:
             return math.radians(_finite(key, settings[key]))
 
-        self.platter_mount = _rot_y(angle("platter_pitch_deg")) @ _rot_x(angle("platter_roll_deg"))
-        self.board_mount = (
-            _rot_z(angle("board_yaw_deg")) @ _rot_y(angle("board_pitch_deg")) @ _rot_x(angle("board_roll_deg"))
-        )
-        self._platter_mount = tuple(self.platter_mount.ravel().tolist())
-        self._board_mount = tuple(self.board_mount.ravel().tolist())
+        def rows(rotation, key: str) -> tuple:
+            return rotation(math.cos(angle(key)), math.sin(angle(key)))
+
+        # fixed parts of the chain, as 9 floats row-major (see _times_matrix)
+        self._platter_mount = _times_matrix(rows(_rot_y_rows, "platter_pitch_deg"), rows(_rot_x_rows, "platter_roll_deg"))
+        self._board_mount = _times_matrix(
+            rows(_rot_z_rows, "board_yaw_deg"),
+            _times_matrix(rows(_rot_y_rows, "board_pitch_deg"), rows(_rot_x_rows, "board_roll_deg")))
         self.radius = _finite("radius_m", settings["radius_m"])
         if self.radius < 0.0:
             raise ValueError(f"radius_m: must be >= 0, got {self.radius}")
@@ -209,7 +195,7 @@ class Turntable(Plant):
         self.truth.altitude = _finite("altitude_m", settings["altitude_m"])
         self.truth.height_agl = 0.0  # on the bench
         rate = EARTH_ROTATION_RATE if settings["earth_rotation"] else 0.0
-        self.earth_rate_ned = rate * np.array([math.cos(latitude), 0.0, -math.sin(latitude)])
+        self._earth_rate_ned = (rate * math.cos(latitude), 0.0, -rate * math.sin(latitude))
         self.advance(0.0)
 
     def joint_angles(self, time: float) -> dict[str, tuple[float, float, float]]:
@@ -249,38 +235,39 @@ class Turntable(Plant):
         platter_rate, platter_rate_dot = rate, _add(rate_dot, (0.0, 0.0, spin_acceleration))
         rate, rate_dot = _transpose_times(self._board_mount, platter_rate), _transpose_times(self._board_mount, platter_rate_dot)
 
-        platter_rotation = _rot_z(heading) @ _rot_x(tilt) @ self.platter_mount @ _rot_z(spin)
-        rotation = platter_rotation @ self.board_mount
+        # Rotation matrices as 9 floats, row-major, for the same reason.
+        platter_rotation = _times_matrix(
+            _times_matrix(_rot_z_rows(math.cos(heading), math.sin(heading)), _rot_x_rows(tilt_cos, tilt_sin)),
+            _times_matrix(self._platter_mount, _rot_z_rows(spin_cos, spin_sin)))
+        rotation = _times_matrix(platter_rotation, self._board_mount)
 
         # The board centre at radius r on the platter's x axis: p = R_p r x̂, so
         # v = R_p (w_p × r x̂) and a = R_p (w_p × (w_p × r x̂) + ẇ_p × r x̂).
         arm = (self.radius, 0.0, 0.0)
         spin_velocity = _cross(platter_rate, arm)
         acceleration_platter = _add(_cross(platter_rate, spin_velocity), _cross(platter_rate_dot, arm))
-        velocity_ned = platter_rotation @ spin_velocity
-        force_ned = platter_rotation @ acceleration_platter - (0.0, 0.0, STANDARD_GRAVITY)
+        velocity_ned = _times(platter_rotation, spin_velocity)
+        force_ned = _add(_times(platter_rotation, acceleration_platter), (0.0, 0.0, -STANDARD_GRAVITY))
 
         # Inertial rate = relative rate + the earth's rate seen in body axes; the latter's
         # body-axis components change as d(Rᵀ Ω)/dt = -w × (Rᵀ Ω).
-        earth_rate_body = tuple((self.earth_rate_ned @ rotation).tolist())
+        earth_rate_body = _transpose_times(rotation, self._earth_rate_ned)
 
+        speed = math.sqrt(velocity_ned[0] ** 2 + velocity_ned[1] ** 2 + velocity_ned[2] ** 2)
+        alpha = beta = 0.0
+        if speed > 0.0:
+            velocity_body = _transpose_times(rotation, velocity_ned)
+            alpha = math.atan2(velocity_body[2], velocity_body[0])
+            beta = math.asin(max(-1.0, min(1.0, velocity_body[1] / speed)))
         truth = self.truth
         truth.time = time
-        truth.dcm[...] = rotation
-        truth.body_rate[...] = _add(rate, earth_rate_body)
-        truth.body_angular_accel[...] = _add(rate_dot, _cross(earth_rate_body, rate))
-        truth.specific_force[...] = force_ned @ rotation  # Rᵀ f_ned
-        truth.velocity_ned[...] = velocity_ned
-        truth.position_ned[...] = platter_rotation[:, 0] * self.radius
-        speed = math.sqrt(float(velocity_ned @ velocity_ned))
-        truth.airspeed = speed  # still air
-        if speed > 0.0:
-            velocity_body = velocity_ned @ rotation
-            truth.alpha = math.atan2(velocity_body[2], velocity_body[0])
-            truth.beta = math.asin(max(-1.0, min(1.0, velocity_body[1] / speed)))
-        else:
-            truth.alpha = 0.0
-            truth.beta = 0.0
+        radius = self.radius
+        # the whole moving part of the truth buffer in one assignment (layout: fastrot.plant)
+        truth.values[:24] = (
+            *rotation, *_add(rate, earth_rate_body), *_add(rate_dot, _cross(earth_rate_body, rate)),
+            *_transpose_times(rotation, force_ned), *velocity_ned,
+            platter_rotation[0] * radius, platter_rotation[3] * radius, platter_rotation[6] * radius)
+        truth.values[28:31] = (speed, alpha, beta)  # still air
         return self.status
 
     def set_controls(self, aileron: float, elevator: float, rudder: float) -> None:
@@ -303,6 +290,41 @@ def _transpose_rot_x(c: float, s: float, v: tuple) -> tuple:
 def _transpose_rot_z(c: float, s: float, v: tuple) -> tuple:
     """Rz(angle)ᵀ v, given the angle's cosine and sine."""
     return (c * v[0] + s * v[1], -s * v[0] + c * v[1], v[2])
+
+
+def _rot_x_rows(c: float, s: float) -> tuple:
+    """Rx(angle) as 9 floats, row-major, given the angle's cosine and sine."""
+    return (1.0, 0.0, 0.0, 0.0, c, -s, 0.0, s, c)
+
+
+def _rot_y_rows(c: float, s: float) -> tuple:
+    """Ry(angle) as 9 floats, row-major, given the angle's cosine and sine."""
+    return (c, 0.0, s, 0.0, 1.0, 0.0, -s, 0.0, c)
+
+
+def _rot_z_rows(c: float, s: float) -> tuple:
+    """Rz(angle) as 9 floats, row-major, given the angle's cosine and sine."""
+    return (c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0)
+
+
+def _times_matrix(a: tuple, b: tuple) -> tuple:
+    """A B for 3 x 3 matrices given row-major as 9 floats (written out: a loop costs twice as much)."""
+    a0, a1, a2, a3, a4, a5, a6, a7, a8 = a
+    b0, b1, b2, b3, b4, b5, b6, b7, b8 = b
+    return (
+        a0 * b0 + a1 * b3 + a2 * b6, a0 * b1 + a1 * b4 + a2 * b7, a0 * b2 + a1 * b5 + a2 * b8,
+        a3 * b0 + a4 * b3 + a5 * b6, a3 * b1 + a4 * b4 + a5 * b7, a3 * b2 + a4 * b5 + a5 * b8,
+        a6 * b0 + a7 * b3 + a8 * b6, a6 * b1 + a7 * b4 + a8 * b7, a6 * b2 + a7 * b5 + a8 * b8,
+    )
+
+
+def _times(m: tuple, v: tuple) -> tuple:
+    """M v for M given row-major as 9 floats."""
+    return (
+        m[0] * v[0] + m[1] * v[1] + m[2] * v[2],
+        m[3] * v[0] + m[4] * v[1] + m[5] * v[2],
+        m[6] * v[0] + m[7] * v[1] + m[8] * v[2],
+    )
 
 
 def _transpose_times(m: tuple, v: tuple) -> tuple:

@@ -45,9 +45,11 @@ from fastrot.scenario import Phase, Scenario, ScenarioError
 SENSOR_LAYOUT = (("gyro", 0, (3,)), ("accel", 3, (3,)), ("mag", 6, (3,)), ("airspeed", 9, ()),
                  ("gps_velocity", 10, (3,)))
 CONTROL_LAYOUT = (("aileron", 0, ()), ("elevator", 1, ()), ("rudder", 2, ()))
-# The shadows' thread is handed recorded rows this many at a time (0.1 s at 200 Hz): waking it
-# for each row would cost more than its steps save.
-SHADOW_PUBLISH_ROWS = 20
+# The shadows' thread is handed recorded rows this many at a time (0.5 s at 200 Hz): each wake-up
+# costs the loop about 25 us (measured in the flagship: the woken thread takes the loop's core for
+# a moment), so 20 rows at a time cost 0.02 s of the flagship's 0.5 s. Telemetry waits for the
+# rows it reads (every 5 s of a tlog; every 0.25 s of a live stream, which is paced anyway).
+SHADOW_PUBLISH_ROWS = 100
 
 
 class Status:

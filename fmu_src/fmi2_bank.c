@@ -125,6 +125,7 @@ typedef struct {
     pthread_cond_t published;  /* more rows, or stop */
     pthread_cond_t stepped;    /* rows done, or a failure */
     size_t publishedRows;      /* rows the loop has recorded and handed over */
+    int idle;                  /* 1 while the worker waits for rows: only then is it woken */
     size_t steppedRows;        /* rows every instance has stepped */
     int stopping;
     int failed;                /* -1, or the instance whose step failed at row failedRow */
@@ -137,7 +138,9 @@ static void *worker_main(void *argument)
     pthread_mutex_lock(&worker->lock);
     for (;;) {
         while (worker->steppedRows == worker->publishedRows && !worker->stopping) {
+            worker->idle = 1;
             pthread_cond_wait(&worker->published, &worker->lock);
+            worker->idle = 0;
         }
         if (worker->steppedRows == worker->publishedRows) {
             break; /* stopping, and every published row is stepped */
@@ -210,12 +213,16 @@ __attribute__((visibility("default"))) BankWorker *fastrot_worker_start(
 __attribute__((visibility("default"))) int fastrot_worker_publish(BankWorker *worker, size_t rows)
 {
     pthread_mutex_lock(&worker->lock);
+    int wake = 0;
     if (rows > worker->publishedRows && !worker->stopping) {
         worker->publishedRows = rows;
-        pthread_cond_signal(&worker->published);
+        wake = worker->idle;
     }
     const int failed = worker->failed;
     pthread_mutex_unlock(&worker->lock);
+    if (wake) {
+        pthread_cond_signal(&worker->published); /* outside the lock: the worker need not wait for it */
+    }
     return failed;
 }
 

@@ -213,16 +213,14 @@ __attribute__((visibility("default"))) BankWorker *fastrot_worker_start(
 __attribute__((visibility("default"))) int fastrot_worker_publish(BankWorker *worker, size_t rows)
 {
     pthread_mutex_lock(&worker->lock);
-    int wake = 0;
     if (rows > worker->publishedRows && !worker->stopping) {
         worker->publishedRows = rows;
-        wake = worker->idle;
+        if (worker->idle) {
+            pthread_cond_signal(&worker->published);
+        }
     }
     const int failed = worker->failed;
     pthread_mutex_unlock(&worker->lock);
-    if (wake) {
-        pthread_cond_signal(&worker->published); /* outside the lock: the worker need not wait for it */
-    }
     return failed;
 }
 

@@ -2,6 +2,11 @@
 own step: the outputs, the clock and the sample counters must come out identical."""
 
 import ctypes
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -194,3 +199,42 @@ def test_freeing_an_estimator_stops_the_thread_that_steps_it_first():
     estimators[0].free()  # without the stop, the thread would step a freed instance
     assert bank.stepped_rows == len(SAMPLES) and bank.failure is None
     bank.close()
+
+
+HELGRIND_SCRIPT = """
+import sys
+import numpy as np
+sys.path.insert(0, {tests!r})
+from fastrot.estimator import BackgroundBank, Estimator
+from test_estimator_bank import GPS_COUNT, SAMPLES, STREAM
+estimators = [Estimator(instance_name=f"e{{i}}") for i in range(2)]
+bank = BackgroundBank(estimators)
+rows = 300
+tables = [np.zeros((rows, e.outputs.size)) for e in estimators]
+bank.record_into(tables)
+bank.start(np.ascontiguousarray(SAMPLES[:rows]), STREAM.mag_count[:rows].astype(np.int64),
+           GPS_COUNT[:rows].astype(np.int64), STREAM.h)
+for row in range(0, rows + 1, 7):  # publish while the thread steps, and read what it wrote
+    bank.publish(row)
+    if row % 70 == 0:
+        bank.wait(row)
+        float(tables[0][max(row - 1, 0)].sum())
+bank.stop(rows)
+bank.close()
+for estimator in estimators:
+    estimator.free()
+print("stepped", bank.stepped_rows)
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(shutil.which("valgrind") is None, reason="valgrind is not installed")
+def test_the_background_thread_is_race_free_under_helgrind(tmp_path):
+    """Helgrind watches every memory access of the loop's and the worker's threads (about 30 s)."""
+    script = tmp_path / "helgrind_bank.py"
+    script.write_text(HELGRIND_SCRIPT.format(tests=str(Path(__file__).resolve().parent)))
+    completed = subprocess.run(["valgrind", "--tool=helgrind", "-q", "--error-exitcode=3", sys.executable, str(script)],
+                               capture_output=True, text=True, timeout=900, env={**os.environ, "PYTHONMALLOC": "malloc"})
+    assert completed.returncode == 0, completed.stderr[-4000:]
+    assert "stepped 300" in completed.stdout
+    assert "Possible data race" not in completed.stderr and "dubious" not in completed.stderr, completed.stderr[-4000:]

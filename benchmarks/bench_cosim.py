@@ -3,8 +3,9 @@
 Run: PYTHONPATH=. python benchmarks/bench_cosim.py [--scenario PATH] [--repeats R] [--no-suite]
 
 Measured in one run, best of R interleaved repeats (other work on the machine only ever adds time):
-  * co-simulation of the scenario as `fastrot run` flies it (estimator + shadows + telemetry tlog),
-    and without telemetry, and without shadows and telemetry;
+  * co-simulation of the scenario as `fastrot run` flies it (estimator + shadows + a tlog written
+    by a process of its own), with the tlog built in process instead, without telemetry, and
+    without shadows and telemetry; each up to a complete tlog (Telemetry.close included);
   * bare JSBSim: the same glider from the same initial state, `fdm.run()` at the same physics rate
     with the surface commands the co-simulation recorded, set at the same controller ticks —
     the floor the co-simulation is measured against (issue 4: target <= 1.5x);
@@ -64,13 +65,19 @@ def fly_plant_only(scenario, series) -> float:
     return time.perf_counter() - start
 
 
-def fly_cosim(scenario, shadows: bool, telemetry: bool, folder: Path):
-    sink = Telemetry([TlogSink(folder / "bench.tlog")]) if telemetry else None
+def fly_cosim(scenario, shadows: bool, tlog: str | None, folder: Path):
+    """The run and its wall seconds up to a complete tlog (Telemetry.close included): `tlog` None,
+    "log process" (what `fastrot run` does) or "in process"."""
+    start = time.perf_counter()
+    telemetry = None
+    if tlog is not None:
+        telemetry = Telemetry([TlogSink(folder / "bench.tlog")], log_process=tlog == "log process")
     try:
-        return simulate(scenario, with_shadows=shadows, telemetry=sink)
+        result = simulate(scenario, with_shadows=shadows, telemetry=telemetry)
     finally:
-        if sink is not None:
-            sink.close()
+        if telemetry is not None:
+            telemetry.close()
+    return result, time.perf_counter() - start
 
 
 def main() -> None:
@@ -84,20 +91,21 @@ def main() -> None:
         sys.exit("bench_cosim: the comparison with bare JSBSim needs a glider scenario")
 
     cases = {
-        "co-simulation (shadows + tlog)": (True, True),
-        "co-simulation (shadows, no telemetry)": (True, False),
-        "co-simulation (no shadows, no telemetry)": (False, False),
+        "co-simulation (shadows + tlog process)": (True, "log process"),
+        "co-simulation (shadows + tlog in process)": (True, "in process"),
+        "co-simulation (shadows, no telemetry)": (True, None),
+        "co-simulation (no shadows, no telemetry)": (False, None),
     }
     plant_only = "plant only (JSBSimGlider.advance)"
     best = {name: float("inf") for name in [*cases, plant_only, "bare JSBSim, same commands"]}
     sim_time = 0.0
     with tempfile.TemporaryDirectory() as folder:
         for _ in range(arguments.repeats):
-            for name, (shadows, telemetry) in cases.items():
-                result = fly_cosim(scenario, shadows, telemetry, Path(folder))
-                best[name] = min(best[name], result.wall_time_s)
+            for name, (shadows, tlog) in cases.items():
+                result, wall = fly_cosim(scenario, shadows, tlog, Path(folder))
+                best[name] = min(best[name], wall)
                 sim_time = result.sim_time_s
-                if shadows and not telemetry:
+                if shadows and tlog is None:
                     recorded = result.series
             best["bare JSBSim, same commands"] = min(best["bare JSBSim, same commands"], fly_bare(scenario, recorded))
             best[plant_only] = min(best[plant_only], fly_plant_only(scenario, recorded))
@@ -107,8 +115,10 @@ def main() -> None:
           f"best of {arguments.repeats}")
     for name, wall in best.items():
         print(f"  {name:42s} {wall:7.3f} s   real-time factor {sim_time / wall:7.1f}x   {wall / bare:5.2f}x bare")
-    tlog_cost = best["co-simulation (shadows + tlog)"] / best["co-simulation (shadows, no telemetry)"]
-    print(f"  telemetry (tlog at log rates) costs {tlog_cost:.2f}x the run without it")
+    for where in ("process", "in process"):
+        tlog_cost = best[f"co-simulation (shadows + tlog {where})"] / best["co-simulation (shadows, no telemetry)"]
+        print(f"  the tlog (at log rates, {'its own process' if where == 'process' else 'in process'}) costs "
+              f"{tlog_cost:.2f}x the run without it")
 
     with tempfile.TemporaryDirectory() as folder:
         job = float("inf")

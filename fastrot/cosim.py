@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import ctypes
 import math
+import mmap
 import time
 from dataclasses import dataclass, field
 
@@ -75,12 +76,23 @@ class RunResult:
     true_gyro_scale: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
 
+def shared_zeros(shape, dtype=np.float64) -> np.ndarray:
+    """A zeroed array in anonymous shared memory: a process forked after it is made sees every
+    later write (telemetry's LogProcess reads the recorder's tables so). The pages come from the
+    kernel already zeroed, and first touch costs less than NumPy's huge pages (0.02 against 0.14 s
+    for the flagship's 55 MB, measured)."""
+    dtype = np.dtype(dtype)
+    size = int(np.prod(shape)) * dtype.itemsize
+    return np.frombuffer(mmap.mmap(-1, max(size, 1)), dtype=dtype, count=int(np.prod(shape))).reshape(shape)
+
+
 class Recorder:
     """Preallocated time series filled one row per step from flat source buffers.
 
     Each channel copies one whole buffer per step (one NumPy call), and is split into the named
     keys of docs/run-folder.md only when the series is exported. A channel made with `table` is
-    filled by someone else (the estimator bank, from C); `record` counts its row too.
+    filled by someone else (the estimator bank, from C); `record` counts its row too. The tables
+    are in shared memory (shared_zeros).
     """
 
     def __init__(self, rows: int) -> None:
@@ -88,10 +100,10 @@ class Recorder:
         self.count = 0
         self._channels: list[tuple[str, tuple, np.ndarray]] = []
         self._copies: list[tuple[np.ndarray, np.ndarray]] = []  # (source, table) copied by record
-        self.time = np.zeros(rows)
-        self.phase_index = np.zeros(rows, dtype=np.int16)
-        self.mag_count = np.zeros(rows, dtype=np.int64)
-        self.gps_count = np.zeros(rows, dtype=np.int64)
+        self.time = shared_zeros(rows)
+        self.phase_index = shared_zeros(rows, dtype=np.int16)
+        self.mag_count = shared_zeros(rows, dtype=np.int64)
+        self.gps_count = shared_zeros(rows, dtype=np.int64)
 
     def add(self, prefix: str, layout: tuple, source: np.ndarray) -> np.ndarray:
         """A channel copied from `source` at each `record`; returns its table."""
@@ -100,7 +112,7 @@ class Recorder:
         return table
 
     def table(self, prefix: str, layout: tuple, width: int, dtype=np.float64) -> np.ndarray:
-        table = np.zeros((self.rows, width), dtype=dtype)
+        table = shared_zeros((self.rows, width), dtype=dtype)
         self._channels.append((prefix, layout, table))
         return table
 
@@ -276,11 +288,11 @@ def simulate(
                 # the flown estimator reads the sample straight from the sensor model's buffer,
                 # the shadows its recorded copy
                 sample_pointer = ctypes.c_void_p(sample.values.ctypes.data)
-                if shadow_bank is not None:
-                    shadow_bank.start(samples, recorder.mag_count, recorder.gps_count, imu_dt)
-                if telemetry is not None:
+                if telemetry is not None:  # first: it may fork a log process, best done before any thread
                     telemetry.start(recorder.columns(), shadow_names,
                                     wait_for_rows=shadow_bank.wait if shadow_bank is not None else None)
+                if shadow_bank is not None:
+                    shadow_bank.start(samples, recorder.mag_count, recorder.gps_count, imu_dt)
             if k % controller_every == 0:
                 if not clock.advance(t, signal):
                     break

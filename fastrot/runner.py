@@ -93,7 +93,7 @@ def run_scenario(
             raise UsageError(f"--mavlink {live_url} --speed {speed:g}: {error}") from None
     sinks.append(mavlink.TlogSink(out_dir / "telemetry.tlog"))
     try:
-        telemetry = mavlink.Telemetry(sinks, rates=scenario.telemetry.get("rates"))
+        telemetry = mavlink.Telemetry(sinks, rates=scenario.telemetry.get("rates"), log_process=True)
     except ValueError as error:
         raise ScenarioError(f"{scenario.path}: [telemetry]: {error}") from None
     progress = _progress_bar(scenario.name) if show_progress else None

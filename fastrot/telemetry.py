@@ -66,17 +66,23 @@ Sinks: `TlogSink(path)` and `LiveSink` (through `open_live_sink(url, speed)`, wh
 frames them) and `close()` (plus `set_heartbeat` when it keeps its own heartbeat); `Telemetry` owns
 its sinks and closes them. Messages are built a batch of noted steps at a time, per sink: a live
 sink's batches span LIVE_BATCH_S of simulated time (it then sends each step's messages when the
-wall clock reaches it), a log's hold LOG_BATCH_STEPS noted steps; the last batch goes at `close`. `replay(run_dir, url, speed)` streams a finished run folder's
-timeseries.npz again through the same `Telemetry`.
+wall clock reaches it), a log's hold LOG_BATCH_STEPS noted steps; the last batch goes at `close`.
+With `Telemetry(..., log_process=True)` (what `fastrot run` uses) the log sinks are written by a
+forked process (LogProcess) from the same columns in shared memory, and the loop only tells it how
+far the rows go. `replay(run_dir, url, speed)` streams a finished run folder's timeseries.npz again
+through the same `Telemetry`.
 """
 
 from __future__ import annotations
 
 import logging
 import math
+import os
+import signal
 import socket
 import threading
 import time
+import traceback
 from pathlib import Path
 from typing import Callable, Iterable, Mapping
 
@@ -651,8 +657,13 @@ class Telemetry:
         sinks: Iterable,
         rates: Mapping[str, float] | None = None,
         epoch_unix_s: float = DEFAULT_EPOCH_UNIX_S,
+        log_process: bool = False,
     ) -> None:
         self._sinks = list(sinks)
+        self._rates, self._epoch_unix_s = rates, epoch_unix_s
+        # logs written by a process of their own (LogProcess), where the platform can fork
+        self._log_process = log_process and hasattr(os, "fork")
+        self._log_writer: LogProcess | None = None
         try:
             overrides = _validated_rates(rates)
             if not (isinstance(epoch_unix_s, (int, float)) and math.isfinite(epoch_unix_s) and epoch_unix_s >= 0.0):
@@ -692,6 +703,13 @@ class Telemetry:
             raise RuntimeError("telemetry: start() called twice")
         self._columns = columns
         self._wait_for_rows = wait_for_rows
+        log_sinks = [sink for sink in self._sinks if not sink.wall_clock_heartbeat]
+        if self._log_process and log_sinks:
+            self._log_writer = LogProcess(Telemetry(log_sinks, self._rates, self._epoch_unix_s), columns, names,
+                                          wait_for_rows)
+            self._sinks = [sink for sink in self._sinks if sink.wall_clock_heartbeat]
+            self._links = [link for link in self._links if link.sink.wall_clock_heartbeat]
+            self._next_due_s = min((link.schedule.earliest_s() for link in self._links), default=math.inf)
         self._shadow_names = names[:_REPORTED_SHADOWS]
         self._texts = [f"{label} = shadow {name}" for label, name in zip(("AHRS2", "AHRS3"), self._shadow_names)]
         for sink in self._sinks:
@@ -700,6 +718,8 @@ class Telemetry:
 
     def update(self, time_s: float, row: int, phase_name: str) -> None:
         """Step `row` of the columns, at simulated time `time_s` (non-decreasing), flown in `phase_name`."""
+        if self._log_writer is not None:
+            self._log_writer.note(row, phase_name)
         if self._latest_time_s <= time_s < self._next_due_s and phase_name == self._phase_name:
             self._latest_time_s = time_s  # for the closing heartbeat's stamp
             return
@@ -729,6 +749,8 @@ class Telemetry:
             return
         self._closed = True
         try:
+            if self._log_writer is not None:
+                self._log_writer.finish()
             for link in self._links:
                 self._send(link)
         finally:
@@ -752,6 +774,108 @@ class Telemetry:
         self.close()
 
 
+# A log process is told of this many more recorded rows at a time (5 s at 200 Hz): each time the
+# loop waits for the shadows' thread to have stepped them (fastrot.estimator.BackgroundBank).
+LOG_PROCESS_ROWS = 1000
+
+
+class LogProcess:
+    """A Telemetry of log sinks (tlogs) run by a forked process of its own, on the same recorded
+    columns, which must be in shared memory (fastrot.cosim.Recorder allocates them so): the loop
+    only tells it, through a pipe, how many rows are recorded and where each phase starts. Building
+    and packing the messages then costs the loop nothing but that (1.23-1.32x the run without the
+    tlog in process, measured in the flagship).
+
+    The process ignores Ctrl-C and SIGTERM (the loop's own handlers end the run, which then closes
+    the pipe), writes every row it was told of when the pipe closes, also when the loop's process
+    is killed, and leaves by os._exit (none of the loop's exit handlers run twice).
+    """
+
+    def __init__(self, telemetry: "Telemetry", columns: Mapping[str, np.ndarray], shadow_names: list[str],
+                 wait_for_rows: Callable[[int], None] | None) -> None:
+        self._wait_for_rows = wait_for_rows
+        self._rows = self._sent_rows = 0
+        self._failed = False
+        self._phase_name: str | None = None
+        self._pending: list[str] = []
+        telemetry.start(columns, shadow_names)
+        read_end, write_end = os.pipe()
+        self.pid = os.fork()
+        if self.pid == 0:
+            os.close(write_end)
+            _serve_log(telemetry, columns, read_end)  # never returns
+        os.close(read_end)
+        self._pipe = write_end
+        for sink in telemetry._sinks:
+            sink.close_copy()  # the process writes them now; nothing is buffered here yet
+
+    def note(self, row: int, phase_name: str) -> None:
+        if phase_name != self._phase_name:
+            self._phase_name = phase_name
+            self._pending.append(f"P\t{row}\t{phase_name}\n")
+        self._rows = row + 1
+        if self._rows - self._sent_rows >= LOG_PROCESS_ROWS:
+            self._tell()
+
+    def _tell(self) -> None:
+        if self._wait_for_rows is not None:
+            self._wait_for_rows(self._rows)
+        message = ("".join(self._pending) + f"R\t{self._rows}\n").encode()
+        self._pending = []
+        self._sent_rows = self._rows
+        if self._pipe is not None and not self._failed:
+            try:
+                while message:
+                    message = message[os.write(self._pipe, message):]
+            except BrokenPipeError:  # the process ended early; finish() reports how
+                self._failed = True
+
+    def finish(self) -> None:
+        """Tell the process of the last rows, close the pipe and wait for it to write them."""
+        if self._pipe is None:
+            return
+        try:
+            self._tell()
+        finally:
+            os.close(self._pipe)
+            self._pipe = None
+            _, status = os.waitpid(self.pid, 0)
+            if status != 0:
+                logger.error("telemetry: the log process failed (wait status %d); the tlog may be incomplete", status)
+
+
+def _serve_log(telemetry: "Telemetry", columns: Mapping[str, np.ndarray], read_end: int) -> None:
+    """The log process: feed `telemetry` the rows the pipe announces, close it at the pipe's end."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    status = 0
+    try:
+        times = columns["time"]
+        phase_name, done, buffered = "", 0, b""
+        phase_starts: list[tuple[int, str]] = []  # (first row, name) announced, not yet reached
+        with os.fdopen(read_end, "rb", buffering=0) as pipe:
+            while chunk := pipe.read(65536):
+                buffered += chunk
+                *lines, buffered = buffered.split(b"\n")
+                for line in lines:
+                    kind, *fields = line.decode().split("\t")
+                    if kind == "P":
+                        phase_starts.append((int(fields[0]), fields[1]))
+                        continue
+                    rows = int(fields[0])
+                    for row in range(done, rows):
+                        while phase_starts and phase_starts[0][0] <= row:
+                            phase_name = phase_starts.pop(0)[1]
+                        telemetry.update(float(times[row]), row, phase_name)
+                    done = rows
+        telemetry.close()
+    except BaseException:
+        traceback.print_exc()
+        status = 1
+    finally:
+        os._exit(status)
+
+
 class TlogSink:
     """A tlog file: each packet preceded by its 8-byte big-endian us timestamp (epoch + simulated
     time), flushed after every batch so an interrupted run leaves a readable file."""
@@ -763,6 +887,11 @@ class TlogSink:
         self.path = Path(path)
         self._file = open(self.path, "wb")
         self._sequence = 0
+
+    def close_copy(self) -> None:
+        """Close this process's copy of the file, for a LogProcess that writes it (nothing is
+        buffered: it is handed over before the first batch)."""
+        self._file.close()
 
     def send(self, messages: mavlink_frames.Messages, epoch_us: int) -> None:
         # the low two bits of the stamp hold MAVProxy's link number

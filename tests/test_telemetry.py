@@ -736,3 +736,34 @@ def test_the_telemetry_benchmark_feeds_every_column_telemetry_reads():
     spec.loader.exec_module(bench)
     columns = bench.recorded_columns(10)
     assert not [key for key in required_columns(bench.SHADOWS) if key not in columns]
+
+
+def test_a_log_process_writes_the_same_tlog(tmp_path):
+    """With log_process the tlog is built by a forked process from the same columns (fastrot run
+    does so): the file is the same, byte for byte, and the rows it waits for are asked for."""
+    series, _ = synthetic_columns(1201)  # more than one LOG_PROCESS_ROWS hand-over
+    asked = []
+    files = {}
+    for log_process in (False, True):
+        path = tmp_path / f"{log_process}.tlog"
+        telemetry = Telemetry([TlogSink(path)], epoch_unix_s=EPOCH_UNIX_S, log_process=log_process)
+        telemetry.start(series, [str(name) for name in series["shadow_names"]], wait_for_rows=asked.append)
+        for row, time_s in enumerate(series["time"].tolist()):
+            telemetry.update(time_s, row, str(series["phase_names"][series["phase_index"][row]]))
+        telemetry.close()
+        files[log_process] = path.read_bytes()
+    assert files[True] == files[False] and len(files[True]) > 10_000
+    assert asked[-2:] == [1000, 1201]  # the log process's hand-overs (the in-process batches ask too)
+
+
+def test_a_failing_log_process_is_reported_and_the_run_goes_on(tmp_path, caplog):
+    series, _ = synthetic_columns(1201)
+    times = series["time"].tolist()
+    series["time"][500] = -1.0  # the log process reads time going backwards there, and stops
+    telemetry = Telemetry([TlogSink(tmp_path / "t.tlog")], epoch_unix_s=EPOCH_UNIX_S, log_process=True)
+    telemetry.start(series, [str(name) for name in series["shadow_names"]])
+    with caplog.at_level(logging.ERROR):
+        for row, time_s in enumerate(times):  # the loop's own times are right: it goes on to the end
+            telemetry.update(time_s, row, "roll")
+        telemetry.close()
+    assert "the log process failed" in caplog.text

@@ -414,14 +414,16 @@ def test_udpin_without_ground_station_warns_once(caplog, monkeypatch):
     assert len(warnings) == 1 and "no ground station" in warnings[0]
 
 
-def write_until_killed(path: str) -> None:
-    """Child process of the interruption test: stream a tlog without end, say when data is on disk."""
-    telemetry = Telemetry([TlogSink(path)], epoch_unix_s=EPOCH_UNIX_S)
-    series, _ = synthetic_columns(400)
+def write_until_killed(path: str, log_process: bool = False) -> None:
+    """Child process of the interruption tests: stream a tlog without end, say when data is on disk
+    (in process) or handed to the log process (2,000 rows: two LOG_PROCESS_ROWS hand-overs)."""
+    telemetry = Telemetry([TlogSink(path)], epoch_unix_s=EPOCH_UNIX_S, log_process=log_process)
+    series, _ = synthetic_columns(3000 if log_process else 400)
     telemetry.start(series, list(SHADOW_OFFSETS_DEG))
     step = 0
     while True:
-        telemetry.update(step / IMU_RATE_HZ, step % 400, "roll")
+        if not log_process or step < 3000:
+            telemetry.update(step / IMU_RATE_HZ, step % len(series["time"]), "roll")
         if step == 2000:  # past two batches (LOG_BATCH_STEPS = 250 noted steps, 1000 IMU steps at 50 Hz)
             print("written", flush=True)
         if step >= 2000:
@@ -447,6 +449,32 @@ def test_an_interrupted_run_leaves_a_readable_tlog(tmp_path):
     assert "BAD_DATA" not in types
     assert len(records) == count_tlog_records(path)
     assert types.count("ATTITUDE") >= 40
+
+
+def test_a_killed_loop_leaves_its_log_process_to_finish_the_tlog(tmp_path):
+    """SIGKILL ends the loop's process at once; its log process sees the pipe close and writes every
+    row it was told of (2,000: ATTITUDE at 50 Hz gives 500), then the closing heartbeat."""
+    path = tmp_path / "telemetry.tlog"
+    code = (
+        f"import sys; sys.path.insert(0, {str(Path(__file__).parent)!r}); "
+        f"from test_telemetry import write_until_killed; write_until_killed({str(path)!r}, log_process=True)"
+    )
+    child = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    try:
+        assert child.stdout.readline().strip() == "written"
+    finally:
+        child.send_signal(signal.SIGKILL)
+        child.wait()
+    deadline = time.monotonic() + 30.0
+    while time.monotonic() < deadline:  # the log process is no child of ours: watch its file
+        records = mavlogdump_json(path) if path.stat().st_size else []
+        if records and records[-1]["meta"]["type"] == "HEARTBEAT" and records[-1]["data"]["base_mode"] == 0:
+            break
+        time.sleep(0.2)
+    types = [record["meta"]["type"] for record in records]
+    assert types[-1] == "HEARTBEAT" and records[-1]["data"]["base_mode"] == 0  # disarmed: closed properly
+    assert len(records) == count_tlog_records(path)
+    assert types.count("ATTITUDE") >= 500
 
 
 def write_run_folder(run_dir: Path, steps: int, shadow_names: tuple[str, ...]) -> dict[str, np.ndarray]:

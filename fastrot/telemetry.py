@@ -774,9 +774,12 @@ class Telemetry:
         self.close()
 
 
-# A log process is told of this many more recorded rows at a time (5 s at 200 Hz): each time the
-# loop waits for the shadows' thread to have stepped them (fastrot.estimator.BackgroundBank).
+# A log process is told of this many more recorded rows at a time (5 s at 200 Hz), up to this many
+# rows behind the loop: each time the loop waits for the shadows' thread to have stepped them
+# (fastrot.estimator.BackgroundBank), which, handed rows every 100 (fastrot.cosim), has done so
+# by then. Told of the newest rows, the loop waited 0.6 ms a time for the thread (9 ms a flagship).
 LOG_PROCESS_ROWS = 1000
+LOG_PROCESS_LAG_ROWS = 250
 
 
 class LogProcess:
@@ -814,15 +817,16 @@ class LogProcess:
             self._phase_name = phase_name
             self._pending.append(f"P\t{row}\t{phase_name}\n")
         self._rows = row + 1
-        if self._rows - self._sent_rows >= LOG_PROCESS_ROWS:
-            self._tell()
+        if self._rows - self._sent_rows >= LOG_PROCESS_ROWS + LOG_PROCESS_LAG_ROWS:
+            self._tell(self._rows - LOG_PROCESS_LAG_ROWS)
 
-    def _tell(self) -> None:
+    def _tell(self, rows: int) -> None:
         if self._wait_for_rows is not None:
-            self._wait_for_rows(self._rows)
-        message = ("".join(self._pending) + f"R\t{self._rows}\n").encode()
-        self._pending = []
-        self._sent_rows = self._rows
+            self._wait_for_rows(rows)
+        announced = [line for line in self._pending if int(line.split("\t")[1]) < rows]
+        self._pending = self._pending[len(announced):]
+        message = ("".join(announced) + f"R\t{rows}\n").encode()
+        self._sent_rows = rows
         if self._pipe is not None and not self._failed:
             try:
                 while message:
@@ -835,7 +839,7 @@ class LogProcess:
         if self._pipe is None:
             return
         try:
-            self._tell()
+            self._tell(self._rows)
         finally:
             os.close(self._pipe)
             self._pipe = None

@@ -27,6 +27,7 @@ from fastrot.metrics import euler_from_dcm
 from fastrot.plant import Truth
 from fastrot.telemetry import (
     LIVE_RATES,
+    LOG_PROCESS_LAG_ROWS,
     LOG_RATES,
     NAMED_VALUES,
     LiveSink,
@@ -416,17 +417,19 @@ def test_udpin_without_ground_station_warns_once(caplog, monkeypatch):
 
 def write_until_killed(path: str, log_process: bool = False) -> None:
     """Child process of the interruption tests: stream a tlog without end, say when data is on disk
-    (in process) or handed to the log process (2,000 rows: two LOG_PROCESS_ROWS hand-overs)."""
+    (in process: two batches of LOG_BATCH_STEPS = 250 noted steps, 1000 IMU steps at 50 Hz) or
+    handed to the log process (two hand-overs: 2,000 rows, told LOG_PROCESS_LAG_ROWS late)."""
     telemetry = Telemetry([TlogSink(path)], epoch_unix_s=EPOCH_UNIX_S, log_process=log_process)
     series, _ = synthetic_columns(3000 if log_process else 400)
     telemetry.start(series, list(SHADOW_OFFSETS_DEG))
+    announce = 2000 + (LOG_PROCESS_LAG_ROWS if log_process else 0)
     step = 0
     while True:
         if not log_process or step < 3000:
             telemetry.update(step / IMU_RATE_HZ, step % len(series["time"]), "roll")
-        if step == 2000:  # past two batches (LOG_BATCH_STEPS = 250 noted steps, 1000 IMU steps at 50 Hz)
+        if step == announce:
             print("written", flush=True)
-        if step >= 2000:
+        if step >= announce:
             time.sleep(0.001)  # go on writing, at a pace that keeps the file small for mavlogdump
         step += 1
 
@@ -769,7 +772,7 @@ def test_the_telemetry_benchmark_feeds_every_column_telemetry_reads():
 def test_a_log_process_writes_the_same_tlog(tmp_path):
     """With log_process the tlog is built by a forked process from the same columns (fastrot run
     does so): the file is the same, byte for byte, and the rows it waits for are asked for."""
-    series, _ = synthetic_columns(1201)  # more than one LOG_PROCESS_ROWS hand-over
+    series, _ = synthetic_columns(1501)  # a LOG_PROCESS_ROWS hand-over, LOG_PROCESS_LAG_ROWS late, and the rest
     asked = []
     files = {}
     for log_process in (False, True):
@@ -781,7 +784,7 @@ def test_a_log_process_writes_the_same_tlog(tmp_path):
         telemetry.close()
         files[log_process] = path.read_bytes()
     assert files[True] == files[False] and len(files[True]) > 10_000
-    assert asked[-2:] == [1000, 1201]  # the log process's hand-overs (the in-process batches ask too)
+    assert asked[-2:] == [1000, 1501]  # the log process's hand-overs (the in-process batches ask too)
 
 
 def test_a_failing_log_process_is_reported_and_the_run_goes_on(tmp_path, caplog):

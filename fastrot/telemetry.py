@@ -75,6 +75,7 @@ through the same `Telemetry`.
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 import os
@@ -703,12 +704,13 @@ class Telemetry:
             raise RuntimeError("telemetry: start() called twice")
         self._columns = columns
         self._wait_for_rows = wait_for_rows
-        log_sinks = [sink for sink in self._sinks if not sink.wall_clock_heartbeat]
+        # the sinks a log process can take over: files, which it writes alone once forked
+        log_sinks = [sink for sink in self._sinks if not sink.wall_clock_heartbeat and hasattr(sink, "close_copy")]
         if self._log_process and log_sinks:
             self._log_writer = LogProcess(Telemetry(log_sinks, self._rates, self._epoch_unix_s), columns, names,
                                           wait_for_rows)
-            self._sinks = [sink for sink in self._sinks if sink.wall_clock_heartbeat]
-            self._links = [link for link in self._links if link.sink.wall_clock_heartbeat]
+            self._sinks = [sink for sink in self._sinks if sink not in log_sinks]
+            self._links = [link for link in self._links if link.sink not in log_sinks]
             self._next_due_s = min((link.schedule.earliest_s() for link in self._links), default=math.inf)
         self._shadow_names = names[:_REPORTED_SHADOWS]
         self._texts = [f"{label} = shadow {name}" for label, name in zip(("AHRS2", "AHRS3"), self._shadow_names)]
@@ -785,9 +787,9 @@ LOG_PROCESS_LAG_ROWS = 250
 class LogProcess:
     """A Telemetry of log sinks (tlogs) run by a forked process of its own, on the same recorded
     columns, which must be in shared memory (fastrot.cosim.Recorder allocates them so): the loop
-    only tells it, through a pipe, how many rows are recorded and where each phase starts. Building
-    and packing the messages then costs the loop nothing but that (1.23-1.32x the run without the
-    tlog in process, measured in the flagship).
+    only tells it, through a pipe, how many rows are recorded and where each phase starts (a JSON
+    line each). The flagship's flight with its tlog then takes 1.09-1.17x the time without one,
+    against 1.32-1.39x with the tlog built in the loop's process (benchmarks/bench_cosim.py).
 
     The process ignores Ctrl-C and SIGTERM (the loop's own handlers end the run, which then closes
     the pipe), writes every row it was told of when the pipe closes, also when the loop's process
@@ -800,7 +802,7 @@ class LogProcess:
         self._rows = self._sent_rows = 0
         self._failed = False
         self._phase_name: str | None = None
-        self._pending: list[str] = []
+        self._phase_starts: list[tuple[int, str]] = []  # (first row, name) not told yet
         telemetry.start(columns, shadow_names)
         read_end, write_end = os.pipe()
         self.pid = os.fork()
@@ -815,7 +817,7 @@ class LogProcess:
     def note(self, row: int, phase_name: str) -> None:
         if phase_name != self._phase_name:
             self._phase_name = phase_name
-            self._pending.append(f"P\t{row}\t{phase_name}\n")
+            self._phase_starts.append((row, phase_name))
         self._rows = row + 1
         if self._rows - self._sent_rows >= LOG_PROCESS_ROWS + LOG_PROCESS_LAG_ROWS:
             self._tell(self._rows - LOG_PROCESS_LAG_ROWS)
@@ -823,9 +825,10 @@ class LogProcess:
     def _tell(self, rows: int) -> None:
         if self._wait_for_rows is not None:
             self._wait_for_rows(rows)
-        announced = [line for line in self._pending if int(line.split("\t")[1]) < rows]
-        self._pending = self._pending[len(announced):]
-        message = ("".join(announced) + f"R\t{rows}\n").encode()
+        told = [start for start in self._phase_starts if start[0] < rows]
+        self._phase_starts = self._phase_starts[len(told):]
+        message = "".join(json.dumps(["phase", row, name]) + "\n" for row, name in told)
+        message = (message + json.dumps(["rows", rows]) + "\n").encode()
         self._sent_rows = rows
         if self._pipe is not None and not self._failed:
             try:
@@ -862,11 +865,11 @@ def _serve_log(telemetry: "Telemetry", columns: Mapping[str, np.ndarray], read_e
                 buffered += chunk
                 *lines, buffered = buffered.split(b"\n")
                 for line in lines:
-                    kind, *fields = line.decode().split("\t")
-                    if kind == "P":
-                        phase_starts.append((int(fields[0]), fields[1]))
+                    kind, *fields = json.loads(line)
+                    if kind == "phase":
+                        phase_starts.append((fields[0], fields[1]))
                         continue
-                    rows = int(fields[0])
+                    rows = fields[0]
                     for row in range(done, rows):
                         while phase_starts and phase_starts[0][0] <= row:
                             phase_name = phase_starts.pop(0)[1]

@@ -773,6 +773,7 @@ def test_a_log_process_writes_the_same_tlog(tmp_path):
     """With log_process the tlog is built by a forked process from the same columns (fastrot run
     does so): the file is the same, byte for byte, and the rows it waits for are asked for."""
     series, _ = synthetic_columns(1501)  # a LOG_PROCESS_ROWS hand-over, LOG_PROCESS_LAG_ROWS late, and the rest
+    series["phase_names"] = np.array(["glide\tout", "roll\n2"])  # names reach the process whatever they hold
     asked = []
     files = {}
     for log_process in (False, True):

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import traceback
 from pathlib import Path
 
 import numpy as np
@@ -64,20 +66,50 @@ def write_report(run_dir: str | Path, metrics: dict | None = None) -> dict[str, 
         written = {}
     else:
         note = None
-        written = {
-            "attitude_error": plot_attitude_error(series, run_dir / PLOT_FILES["attitude_error"]),
-            "dcm_bottom_row": plot_dcm_bottom_row(series, run_dir / PLOT_FILES["dcm_bottom_row"]),
-            "roll_pitch_trajectory": plot_roll_pitch_trajectory(
-                series, run_dir / PLOT_FILES["roll_pitch_trajectory"]
-            ),
-            "gyro_gains": plot_gyro_gains(series, truth_gyro_gains(metrics), run_dir / PLOT_FILES["gyro_gains"]),
-            "integrators": plot_integrators(series, run_dir / PLOT_FILES["integrators"]),
-            "body_rates": plot_body_rates(series, run_dir / PLOT_FILES["body_rates"]),
-        }
+        truth_gains = truth_gyro_gains(metrics)
+        written = draw_plots({
+            "attitude_error": lambda path: plot_attitude_error(series, path),
+            "dcm_bottom_row": lambda path: plot_dcm_bottom_row(series, path),
+            "roll_pitch_trajectory": lambda path: plot_roll_pitch_trajectory(series, path),
+            "gyro_gains": lambda path: plot_gyro_gains(series, truth_gains, path),
+            "integrators": lambda path: plot_integrators(series, path),
+            "body_rates": lambda path: plot_body_rates(series, path),
+        }, run_dir)
     summary_path = run_dir / "summary.md"
     summary_path.write_text(summary_markdown(metrics, written, note))
     written["summary"] = summary_path
     return written
+
+
+#: the plots a forked process draws where there is a second core: about half of the time (the
+#: flagship's, measured: these four 0.80 s, the other two 0.69 s; all six one after another 1.5 s)
+FORKED_PLOTS = ("dcm_bottom_row", "roll_pitch_trajectory", "gyro_gains", "body_rates")
+
+
+def draw_plots(plotters: dict, run_dir: Path) -> dict[str, Path]:
+    """Draw each plot (name -> function of its PNG path) into run_dir; the plots are independent,
+    so where the machine has a second core a forked process draws FORKED_PLOTS meanwhile. Should it
+    fail, they are drawn here again, where the error is raised and named."""
+    paths = {name: run_dir / PLOT_FILES[name] for name in plotters}
+    forked = [name for name in plotters if name in FORKED_PLOTS] if hasattr(os, "fork") and (os.cpu_count() or 1) > 1 else []
+    child = os.fork() if forked else -1
+    if child == 0:
+        status = 0
+        try:
+            for name in forked:
+                plotters[name](paths[name])
+        except BaseException:
+            traceback.print_exc()
+            status = 1
+        finally:
+            os._exit(status)
+    for name in plotters:
+        if name not in forked:
+            plotters[name](paths[name])
+    if forked and os.waitpid(child, 0)[1] != 0:
+        for name in forked:
+            plotters[name](paths[name])
+    return paths
 
 
 # ----------------------------------------------------------------------------------------------

@@ -167,3 +167,25 @@ def test_roll_pitch_error_of_a_level_board_is_its_roll_and_pitch_error():
     truth = np.eye(3)[None]
     estimate = rotation_x(np.radians(2.0))[None]
     np.testing.assert_allclose(roll_pitch_error_deg(estimate, truth), [[2.0, 0.0]], atol=1e-9)
+
+
+def test_plots_drawn_in_a_forked_process_that_fails_are_drawn_again_here(tmp_path, monkeypatch):
+    """A second core draws half the plots (report.FORKED_PLOTS) in a forked process. If it fails,
+    the caller draws them itself: the error is raised where it can be seen, with its name."""
+    from fastrot import report
+
+    synthetic_run(tmp_path)
+    calls = []
+    original = report.plot_gyro_gains
+
+    def failing(series, truth, path):
+        calls.append(path.name)  # counted in this process only: the forked one's calls are lost
+        raise RuntimeError("gyro gains plot broke")
+
+    monkeypatch.setattr(report, "plot_gyro_gains", failing)
+    with pytest.raises(RuntimeError, match="gyro gains plot broke"):
+        write_report(tmp_path)
+    assert calls == ["gyro_gains.png"]  # drawn (and failed) here once more
+    monkeypatch.setattr(report, "plot_gyro_gains", original)
+    written = write_report(tmp_path)
+    assert all(path.read_bytes().startswith(PNG_SIGNATURE) for name, path in written.items() if name != "summary")

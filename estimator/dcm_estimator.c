@@ -24,7 +24,8 @@
  *      accelerometer's down vectors scatter, at a rate that rises with the gain boost up to
  *      critical damping (fastrot's addition, gyroCalibrationBoost); only the feedback's part
  *      along the rotation axis is read, and spread over the axes as a least-squares step that
- *      remembers which combinations of gains earlier rotations measured (calibrate_gains);
+ *      remembers which combinations of gains earlier rotations measured (fastrot's addition,
+ *      gyroCalibrationAxial; calibrate_gains);
  *   8. rotation update R <- R U(theta), theta = (Omega + omega_P + omega_I) h (Eq. 8 / Eq. 9 /
  *      exact), then renormalisation; the gyro part of theta carries the rate's trend over the
  *      step (see gyro_angle);
@@ -263,6 +264,8 @@ void dcm_default_params(DcmParams *params) {
     params->gyroCalibrationTau = 10.0;
     /* fastrot's addition (not in the seed or MatrixPilot): see calibration_rate. */
     params->gyroCalibrationBoost = 1;
+    /* fastrot's addition (not in the seed or MatrixPilot): see calibrate_gains. */
+    params->gyroCalibrationAxial = 1;
     params->gyroCalibrationMinRate = 50.0 * DCM_DEG;
     params->gyroGainLimit = 0.1;
     params->rotationUpdate = DCM_UPDATE_EXACT;
@@ -307,6 +310,7 @@ const char *dcm_invalid_parameter(const DcmParams *p) {
     if (!is_switch(p->gyroCalibration)) return "gyroCalibration";
     if (!in_range(p->gyroCalibrationTau, 1e-9, 1e9)) return "gyroCalibrationTau";
     if (!is_switch(p->gyroCalibrationBoost)) return "gyroCalibrationBoost";
+    if (!is_switch(p->gyroCalibrationAxial)) return "gyroCalibrationAxial";
     if (!in_range(p->gyroCalibrationMinRate, 0.0, 1e3)) return "gyroCalibrationMinRate";
     if (!in_range(p->gyroGainLimit, 0.0, 0.99)) return "gyroGainLimit";
     if (p->rotationUpdate < DCM_UPDATE_FIRST_ORDER || p->rotationUpdate > DCM_UPDATE_EXACT)
@@ -846,6 +850,17 @@ static void calibrate_gains(DcmState *state, const DcmParams *p, const double om
     }
 }
 
+/* The seed's Eq. 7 as written (gyroCalibrationAxial off): the proportional feedback P taken for the
+ * gyro error, n_i P_i / |Omega| is axis i's gain error, integrated at rate r. */
+static void calibrate_gains_per_axis(DcmState *state, const DcmParams *p, const double omega_gyro[3],
+                                     double spin_rate, const double feedback[3], double rh) {
+    for (int i = 0; i < 3; ++i) {
+        const double gain_error = omega_gyro[i] / spin_rate * feedback[i] / spin_rate;
+        state->gyroGain[i] = clamp(state->gyroGain[i] + rh * gain_error, 1.0 - p->gyroGainLimit,
+                                   1.0 + p->gyroGainLimit);
+    }
+}
+
 /* What a rotation told the calibration fades over GAIN_MEMORY_TIME: C relaxes towards I, so a
  * combination measured long ago is learnt again like a new one. */
 static void age_gain_information(DcmState *state, double h) {
@@ -989,8 +1004,12 @@ DcmStatus dcm_step(DcmState *state, const DcmParams *p, const DcmInputs *in, dou
         const int magnetometer_only = state->accelScattered && !gps_reference;
         double feedback[3];
         for (int i = 0; i < 3; ++i) feedback[i] = magnetometer_only ? boost * p->kpYaw * e_yaw[i] : omega_P[i];
-        calibrate_gains(state, p, omega_gyro, spin_rate, feedback, calibration_rate(p, boost) * h,
-                        !magnetometer_only);
+        const double rh = calibration_rate(p, boost) * h;
+        if (p->gyroCalibrationAxial) {
+            calibrate_gains(state, p, omega_gyro, spin_rate, feedback, rh, !magnetometer_only);
+        } else {
+            calibrate_gains_per_axis(state, p, omega_gyro, spin_rate, feedback, rh);
+        }
     }
 
     /* The GPS reference's integral of R accel over the step (take_gps_fix), with the attitude at

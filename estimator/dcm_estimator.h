@@ -36,6 +36,8 @@ typedef struct {
     int gyroCalibration;           /* in-flight gyro gain calibration (Eq. 7)    */
     double gyroCalibrationTau;     /* s                                          */
     int gyroCalibrationBoost;      /* calibrate faster at high rates, up to critical damping */
+    int gyroCalibrationAxial;      /* Eq. 7 from the feedback along the rotation axis, as a least-squares
+                                      step with memory (calibrate_gains); 0: the seed's n_i P_i */
     double gyroCalibrationMinRate; /* rad/s                                      */
     double gyroGainLimit;          /* gains stay within 1 +/- limit              */
     int rotationUpdate;            /* DcmRotationUpdate                          */

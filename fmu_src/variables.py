@@ -124,6 +124,11 @@ _PARAMETERS = [
             "Raise the calibration rate with the gain boost, up to the rate at which the calibration and the "
             "proportional loop it reads are critically damped (boost * min(kpRollPitch, kpYaw) / 4), never "
             "below 1 / gyroCalibrationTau (fastrot's addition, not in the seed)"),
+    _switch("gyroCalibrationAxial",
+            "Read Eq. 7's gain errors from the feedback along the rotation axis only, where the attitude "
+            "error's rotation adds nothing, and spread them as a least-squares step that remembers which "
+            "combinations of gains earlier rotations measured; off: the seed's n_i P_i per axis "
+            "(fastrot's addition, not in the seed)"),
     _real_parameter("gyroCalibrationMinRate", "rad/s", 50.0 * DEG, 0.0, 100.0,
                     "Spin rate above which the gains are calibrated"),
     _real_parameter("gyroGainLimit", "1", 0.1, 0.0, 0.5,

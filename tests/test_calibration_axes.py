@@ -1,7 +1,7 @@
-"""Eq. 7 across several gyro axes (estimator/dcm_estimator.c, calibrate_gains): the gain errors are
-read only from the feedback along the rotation axis n, where it measures a . delta with
-a = (n_x^2, n_y^2, n_z^2), and spread as a least-squares step that remembers which combinations
-of gain errors earlier rotations measured.
+"""Eq. 7 across several gyro axes (gyroCalibrationAxial; estimator/dcm_estimator.c, calibrate_gains):
+the gain errors are read only from the feedback along the rotation axis n, where it measures a . delta
+with a = (n_x^2, n_y^2, n_z^2), and spread as a least-squares step that remembers which combinations
+of gain errors earlier rotations measured. Each test flies the seed's Eq. 7 (the switch off) too.
 
 The streams are exact rigid rotations of a board at rest at the centre of rotation (the
 accelerometer reads gravity alone), a 4 Hz magnetometer without latency, 200 Hz.
@@ -12,8 +12,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 
-from fastrot.estimator import Estimator
+from fastrot.estimator import Estimator, ParameterError
 from test_fmu_streams import EARTH_FIELD_NED, STANDARD_GRAVITY, _exp_so3
 
 H = 0.005
@@ -38,10 +39,11 @@ def rigid_stream(segments, scale_error=(0.0, 0.0, 0.0), accel_offset=(0.0, 0.0, 
     return samples, (np.arange(count) // 50).astype(np.int32), np.arange(count) * H
 
 
-def gain_error_pct(segments, scale_error=(0.0, 0.0, 0.0), accel_offset=(0.0, 0.0, 0.0)):
-    """(time after each sample, gain error in % of the truth per axis) with every extension on."""
+def gain_error_pct(segments, scale_error=(0.0, 0.0, 0.0), accel_offset=(0.0, 0.0, 0.0), axial=True):
+    """(time after each sample, gain error in % of the truth per axis) with every extension on, Eq. 7
+    along the axis (gyroCalibrationAxial) or as the seed writes it."""
     samples, mag_count, time = rigid_stream(segments, scale_error, accel_offset)
-    with Estimator({"magLatency": 0.0}) as estimator:
+    with Estimator({"magLatency": 0.0, "gyroCalibrationAxial": axial}) as estimator:
         result = estimator.run(samples, mag_count, H)
     return time + H, 100.0 * (result["gyro_gain"] * (1.0 + np.asarray(scale_error)) - 1.0)
 
@@ -51,8 +53,11 @@ def test_a_body_fixed_reference_offset_is_not_read_as_gyro_error():
     spin about a tilted axis the reference's offset holds a steady attitude error theta, and the
     feedback across the axis settles at -Omega x theta. Read as gyro error (Eq. 7's n_i P_i) that
     moved the roll and yaw gains by +0.38 and -0.25 %; along the axis Omega x theta is zero."""
-    _, error = gain_error_pct([(2.0, (0.0, 0.0, 0.0)), (40.0, SPIN * TILTED_AXIS)], accel_offset=(-0.258, 0.0, 0.0))
+    segments, offset = [(2.0, (0.0, 0.0, 0.0)), (40.0, SPIN * TILTED_AXIS)], (-0.258, 0.0, 0.0)
+    _, error = gain_error_pct(segments, accel_offset=offset)
     assert np.abs(error[-1]).max() < 0.05  # measured 0.002 %
+    _, seed_error = gain_error_pct(segments, accel_offset=offset, axial=False)
+    assert np.abs(seed_error[-1]).max() > 0.3  # measured +0.38 / -0.25 %
 
 
 def test_a_later_roll_corrects_the_yaw_gain_through_what_the_spin_measured():
@@ -61,9 +66,17 @@ def test_a_later_roll_corrects_the_yaw_gain_through_what_the_spin_measured():
     the step remembers that the spin tied the yaw gain to it. Without that memory the roll cannot
     touch the yaw gain (n_z = 0): it stayed 1.13 % off."""
     scale = (0.05, 0.0, 0.04)
-    time, error = gain_error_pct([(2.0, (0.0, 0.0, 0.0)), (40.0, SPIN * TILTED_AXIS), (5.0, (0.0, 0.0, 0.0)),
-                                  (40.0, (SPIN, 0.0, 0.0)), (5.0, (0.0, 0.0, 0.0))], scale_error=scale)
+    segments = [(2.0, (0.0, 0.0, 0.0)), (40.0, SPIN * TILTED_AXIS), (5.0, (0.0, 0.0, 0.0)), (40.0, (SPIN, 0.0, 0.0)),
+                (5.0, (0.0, 0.0, 0.0))]
+    time, error = gain_error_pct(segments, scale_error=scale)
     after_spin = error[np.searchsorted(time, 42.0)]
     assert abs(TILTED_AXIS**2 @ after_spin) < 0.05  # the combination the spin measures
     assert abs(after_spin[2]) > 0.5  # but not the yaw gain itself (measured -1.10 %)
     assert np.abs(error[-1]).max() < 0.2  # measured x 0.00, z -0.06 %
+    _, seed_error = gain_error_pct(segments, scale_error=scale, axial=False)
+    assert abs(seed_error[-1, 2]) > 1.0  # the seed's Eq. 7: the roll leaves the yaw gain where it was (-1.13 %)
+
+
+def test_the_switch_is_checked():
+    with pytest.raises(ParameterError, match="gyroCalibrationAxial"):
+        Estimator({"gyroCalibrationAxial": 2})

@@ -434,19 +434,24 @@ def write_until_killed(path: str, log_process: bool = False) -> None:
         step += 1
 
 
-def test_an_interrupted_run_leaves_a_readable_tlog(tmp_path):
-    path = tmp_path / "telemetry.tlog"
+def kill_while_writing(path: Path, log_process: bool, linger_s: float) -> None:
+    """Run write_until_killed in a child process, SIGKILL it `linger_s` after it says "written"."""
     code = (
         f"import sys; sys.path.insert(0, {str(Path(__file__).parent)!r}); "
-        f"from test_telemetry import write_until_killed; write_until_killed({str(path)!r})"
+        f"from test_telemetry import write_until_killed; write_until_killed({str(path)!r}, {log_process!r})"
     )
     child = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
     try:
         assert child.stdout.readline().strip() == "written"
-        time.sleep(0.3)
+        time.sleep(linger_s)
     finally:
         child.send_signal(signal.SIGKILL)
         child.wait()
+
+
+def test_an_interrupted_run_leaves_a_readable_tlog(tmp_path):
+    path = tmp_path / "telemetry.tlog"
+    kill_while_writing(path, log_process=False, linger_s=0.3)
     records = mavlogdump_json(path)
     types = [record["meta"]["type"] for record in records]
     assert "BAD_DATA" not in types
@@ -458,16 +463,7 @@ def test_a_killed_loop_leaves_its_log_process_to_finish_the_tlog(tmp_path):
     """SIGKILL ends the loop's process at once; its log process sees the pipe close and writes every
     row it was told of (2,000: ATTITUDE at 50 Hz gives 500), then the closing heartbeat."""
     path = tmp_path / "telemetry.tlog"
-    code = (
-        f"import sys; sys.path.insert(0, {str(Path(__file__).parent)!r}); "
-        f"from test_telemetry import write_until_killed; write_until_killed({str(path)!r}, log_process=True)"
-    )
-    child = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
-    try:
-        assert child.stdout.readline().strip() == "written"
-    finally:
-        child.send_signal(signal.SIGKILL)
-        child.wait()
+    kill_while_writing(path, log_process=True, linger_s=0.0)
     deadline = time.monotonic() + 30.0
     while time.monotonic() < deadline:  # the log process is no child of ours: watch its file
         records = mavlogdump_json(path) if path.stat().st_size else []

@@ -55,6 +55,8 @@ soft iron, IMU lever arm, power-up tilt) default to none: they belong to the sce
 
 from __future__ import annotations
 
+import ctypes
+import functools
 import math
 
 import numpy as np
@@ -192,58 +194,87 @@ def _draw(generator: np.random.Generator, shape, limit) -> list:
     return (generator.uniform(-1.0, 1.0, size=3) * np.asarray(limit)).tolist()
 
 
-def _axis_angle_log(rotation: np.ndarray) -> np.ndarray:
-    """The rotation vector φ with exp([φ×]) = rotation (angle below π)."""
-    skew = np.array((rotation[2, 1] - rotation[1, 2], rotation[0, 2] - rotation[2, 0], rotation[1, 0] - rotation[0, 1]))
-    sine2 = float(np.linalg.norm(skew))  # 2 sin(angle)
-    angle = math.atan2(0.5 * sine2, 0.5 * (float(np.trace(rotation)) - 1.0))
-    if sine2 < 1e-12:
-        return 0.5 * skew  # angle ≈ sin(angle)
-    return skew * (angle / sine2)
+class _Triaxial(ctypes.Structure):
+    """M x + bias + noise, saturated and quantised (sensors/sensor_model.c evaluates it)."""
+
+    _fields_ = [("matrix", ctypes.c_double * 9), ("bias", ctypes.c_double * 3), ("range", ctypes.c_double),
+                ("lsb", ctypes.c_double)]
+
+    @classmethod
+    def of(cls, matrix, bias, value_range: float, lsb: float) -> "_Triaxial":
+        return cls((ctypes.c_double * 9)(*(float(v) for row in matrix for v in row)),
+                   (ctypes.c_double * 3)(*(float(v) for v in bias)), value_range, lsb)
 
 
-def _axis_angle_exp(vector: np.ndarray) -> np.ndarray:
-    """Rodrigues' formula."""
-    angle = float(np.linalg.norm(vector))
-    skew = np.array(((0.0, -vector[2], vector[1]), (vector[2], 0.0, -vector[0]), (-vector[1], vector[0], 0.0)))
-    if angle < 1e-12:
-        return np.eye(3) + skew
-    return np.eye(3) + (math.sin(angle) / angle) * skew + ((1.0 - math.cos(angle)) / angle**2) * (skew @ skew)
+class _Schedule(ctypes.Structure):
+    """Deliveries every `period` from the first sample on (schedule_due in sensor_model.c)."""
+
+    _fields_ = [("period", ctypes.c_double), ("firstTime", ctypes.c_double), ("started", ctypes.c_int64),
+                ("nextIndex", ctypes.c_int64)]
 
 
-def interpolate_rotation(first: np.ndarray, second: np.ndarray, fraction: float) -> np.ndarray:
-    """The rotation a `fraction` of the way from `first` to `second` at constant body rate."""
-    return first @ _axis_angle_exp(fraction * _axis_angle_log(first.T @ second))
+class _NoiseBlock(ctypes.Structure):
+    _fields_ = [("rows", ctypes.POINTER(ctypes.c_double)), ("count", ctypes.c_int64), ("next", ctypes.c_int64)]
 
 
-class _TriaxialSensor:
-    """M x + bias (+ random walk) + noise, saturated and quantised, in plain float arithmetic.
+class _SensorState(ctypes.Structure):
+    """sensor_model.c's SensorModel, field by field (checked against its size when loaded)."""
 
-    Called at IMU rate on 3-vectors: NumPy's per-call overhead on arrays this small costs more
-    than the arithmetic, so the matrix and state are Python floats.
-    """
+    _fields_ = [
+        ("gyro", _Triaxial), ("accel", _Triaxial), ("mag", _Triaxial),
+        ("imuPosition", ctypes.c_double * 3), ("hasLeverArm", ctypes.c_int64),
+        ("airspeedThreshold", ctypes.c_double), ("magLatency", ctypes.c_double),
+        ("earthField", ctypes.c_double * 3), ("gpsLatency", ctypes.c_double), ("hasGps", ctypes.c_int64),
+        ("magSchedule", _Schedule), ("gpsSchedule", _Schedule),
+        ("truthDcm", ctypes.c_int64), ("truthRate", ctypes.c_int64), ("truthAngularAccel", ctypes.c_int64),
+        ("truthForce", ctypes.c_int64), ("truthAirspeed", ctypes.c_int64), ("truthVelocity", ctypes.c_int64),
+        ("imuNoise", _NoiseBlock), ("magNoise", _NoiseBlock), ("gpsNoise", _NoiseBlock),
+        ("historyTime", ctypes.POINTER(ctypes.c_double)), ("historyDcm", ctypes.POINTER(ctypes.c_double)),
+        ("historyVelocity", ctypes.POINTER(ctypes.c_double)),
+        ("historySize", ctypes.c_int64), ("historyHead", ctypes.c_int64), ("historyCount", ctypes.c_int64),
+        ("lastTime", ctypes.c_double), ("magCount", ctypes.c_int64), ("gpsCount", ctypes.c_int64),
+    ]
 
-    def __init__(self, matrix, bias, value_range: float, lsb: float) -> None:
-        self.m = [float(v) for row in matrix for v in row]
-        self.bias = [float(v) for v in bias]
-        self.range = value_range
-        self.lsb = lsb
 
-    def measure(self, x: float, y: float, z: float, nx: float, ny: float, nz: float) -> tuple:
-        m, b = self.m, self.bias
-        high = self.range
-        low = -high
-        # written out per axis: a helper call per axis costs more than the arithmetic
-        ox = m[0] * x + m[1] * y + m[2] * z + b[0] + nx
-        oy = m[3] * x + m[4] * y + m[5] * z + b[1] + ny
-        oz = m[6] * x + m[7] * y + m[8] * z + b[2] + nz
-        ox = high if ox > high else (low if ox < low else ox)
-        oy = high if oy > high else (low if oy < low else oy)
-        oz = high if oz > high else (low if oz < low else oz)
-        lsb = self.lsb
-        if lsb > 0.0:
-            return round(ox / lsb) * lsb, round(oy / lsb) * lsb, round(oz / lsb) * lsb
-        return ox, oy, oz
+# fastrot_sensor_sample's results (sensor_model.c)
+_NEED_IMU_NOISE, _NEED_MAG_NOISE, _NEED_GPS_NOISE, _DELIVERED = 1, 2, 4, 8 | 16
+_ERROR_TIME_ORDER, _ERROR_HISTORY_SHORT = -1, -2
+_DOUBLE_POINTER = ctypes.POINTER(ctypes.c_double)
+
+
+@functools.cache
+def _library() -> ctypes.CDLL:
+    from fastrot.fmu import build_sensor_library
+
+    library = ctypes.CDLL(str(build_sensor_library()))
+    library.fastrot_sensor_model_size.restype = ctypes.c_size_t
+    if library.fastrot_sensor_model_size() != ctypes.sizeof(_SensorState):
+        raise RuntimeError("fastrot.sensors._SensorState no longer matches sensors/sensor_model.c's SensorModel")
+    for name in ("fastrot_sensor_sample", "fastrot_sensor_attitude_at", "fastrot_sensor_velocity_at"):
+        getattr(library, name).restype = ctypes.c_int
+    library.fastrot_sensor_sample.argtypes = (ctypes.c_void_p, ctypes.c_void_p, ctypes.c_double, ctypes.c_void_p)
+    library.fastrot_sensor_attitude_at.argtypes = (ctypes.c_void_p, ctypes.c_double, ctypes.c_void_p)
+    library.fastrot_sensor_velocity_at.argtypes = (ctypes.c_void_p, ctypes.c_double, ctypes.c_void_p)
+    return library
+
+
+class _NoiseStream:
+    """Scaled standard normals for the C model, drawn a block of rows per NumPy call into a buffer
+    it reads. Each stream has a generator of its own, so drawing a block before it is needed gives
+    the rows drawing it when needed would."""
+
+    def __init__(self, generator: np.random.Generator, scale, block_rows: int, block: _NoiseBlock) -> None:
+        self.generator = generator
+        self.scale = np.asarray(scale, dtype=float)
+        self.rows = np.empty((block_rows, len(self.scale)))
+        self.block = block
+        block.rows = self.rows.ctypes.data_as(_DOUBLE_POINTER)
+        block.count = block_rows
+        self.refill()
+
+    def refill(self) -> None:
+        np.multiply(self.generator.standard_normal(self.rows.shape), self.scale, out=self.rows)
+        self.block.next = 0
 
 
 class SensorSample:
@@ -268,29 +299,6 @@ class SensorSample:
 
 # Where the sampled quantities sit in Truth.values.
 _TRUTH_INDEX = {name: start for name, start, _ in TRUTH_LAYOUT}
-_DCM, _RATE = _TRUTH_INDEX["dcm"], _TRUTH_INDEX["body_rate"]
-_ANGULAR_ACCEL, _FORCE = _TRUTH_INDEX["body_angular_accel"], _TRUTH_INDEX["specific_force"]
-_AIRSPEED, _VELOCITY = _TRUTH_INDEX["airspeed"], _TRUTH_INDEX["velocity_ned"]
-
-
-class _NoiseRows:
-    """Scaled standard normals served one row at a time, drawn a block of rows per NumPy call."""
-
-    def __init__(self, generator: np.random.Generator, scale, block_rows: int) -> None:
-        self.generator = generator
-        self.scale = np.asarray(scale, dtype=float)
-        self.block_rows = block_rows
-        self.rows: list = []
-        self.next_row = 0
-
-    def next(self) -> list:
-        if self.next_row == len(self.rows):
-            block = self.generator.standard_normal((self.block_rows, len(self.scale))) * self.scale
-            self.rows = block.tolist()
-            self.next_row = 0
-        row = self.rows[self.next_row]
-        self.next_row += 1
-        return row
 
 
 class SensorModel:
@@ -300,6 +308,9 @@ class SensorModel:
     so a run can record the chip it flew with. For metrics and tests: `true_gyro_scale` (per-axis
     s_i), `true_gyro_matrix`, `true_gyro_bias` (rad/s), `true_accel_matrix`, `true_accel_bias`,
     `accel_offset` (what the power-up calibration subtracts), `earth_field_ned` (µT).
+
+    The per-sample arithmetic runs in C (sensors/sensor_model.c, on a `_SensorState` this object
+    owns, with the buffers it points to); everything else is here.
     """
 
     def __init__(self, config: dict | None, seed: int, imu_rate_hz: float) -> None:
@@ -317,12 +328,13 @@ class SensorModel:
         self.imu_rate_hz = float(imu_rate_hz)
         dt = 1.0 / self.imu_rate_hz
         bandwidth_root = math.sqrt(0.5 * self.imu_rate_hz)
+        state = self._state = _SensorState()
 
         self.true_gyro_matrix = np.eye(3) + np.diag(c["gyro_scale_pct"]) / 100.0 + np.array(c["gyro_cross_axis_pct"]) / 100.0
         self.true_gyro_scale = np.diag(self.true_gyro_matrix) - 1.0
         self.true_gyro_bias = np.radians(c["gyro_bias_dps"])
         gyro_offset = self.true_gyro_bias if c["gyro_power_up_calibration"] else np.zeros(3)
-        self.gyro = _TriaxialSensor(
+        state.gyro = _Triaxial.of(
             self.true_gyro_matrix, self.true_gyro_bias - gyro_offset, c["gyro_range_dps"] * _DEG, c["gyro_lsb_dps"] * _DEG
         )
 
@@ -338,11 +350,11 @@ class SensorModel:
             self.accel_offset = self.true_accel_matrix @ power_up_force + self.true_accel_bias - level
         else:
             self.accel_offset = np.zeros(3)
-        self.accel = _TriaxialSensor(
+        state.accel = _Triaxial.of(
             self.true_accel_matrix, self.true_accel_bias - self.accel_offset, c["accel_range_mps2"], c["accel_lsb_mps2"]
         )
-        self.imu_position = [float(v) for v in c["imu_position_m"]]
-        self._has_lever_arm = any(v != 0.0 for v in self.imu_position)
+        state.imuPosition[:] = [float(v) for v in c["imu_position_m"]]
+        state.hasLeverArm = any(v != 0.0 for v in c["imu_position_m"])
 
         # per IMU step: gyro noise (3), gyro walk (3), accel noise (3), accel walk (3), airspeed noise (1)
         noise_scale = (
@@ -352,141 +364,91 @@ class SensorModel:
             + [c["accel_bias_walk_mps2_per_sqrt_s"] * math.sqrt(dt)] * 3
             + [c["airspeed_noise_mps"]]
         )
-        self._imu_noise = _NoiseRows(imu_noise, noise_scale, block_rows=2048)
-        self._airspeed_threshold = c["airspeed_threshold_mps"]
+        self._noise = {
+            _NEED_IMU_NOISE: _NoiseStream(imu_noise, noise_scale, 2048, state.imuNoise),
+            _NEED_MAG_NOISE: _NoiseStream(mag_noise, [c["mag_noise_ut"]] * 3, 256, state.magNoise),
+            _NEED_GPS_NOISE: _NoiseStream(gps_noise, c["gps_velocity_noise_mps"], 256, state.gpsNoise),
+        }
+        state.airspeedThreshold = c["airspeed_threshold_mps"]
 
         declination, inclination = c["mag_declination_deg"] * _DEG, c["mag_inclination_deg"] * _DEG
         self.earth_field_ned = c["mag_intensity_ut"] * np.array(
             [math.cos(inclination) * math.cos(declination), math.cos(inclination) * math.sin(declination), math.sin(inclination)]
         )
-        self.mag = _TriaxialSensor(c["mag_soft_iron"], c["mag_hard_iron_ut"], c["mag_range_ut"], c["mag_lsb_ut"])
-        self._mag_noise = _NoiseRows(mag_noise, [c["mag_noise_ut"]] * 3, block_rows=256)
+        state.mag = _Triaxial.of(c["mag_soft_iron"], c["mag_hard_iron_ut"], c["mag_range_ut"], c["mag_lsb_ut"])
+        state.earthField[:] = self.earth_field_ned.tolist()
         self.mag_period = 1.0 / c["mag_rate_hz"]
-        self.mag_latency = c["mag_latency_s"]
-        self._mag_schedule = _Schedule(self.mag_period)
-        self._gps_noise = _NoiseRows(gps_noise, c["gps_velocity_noise_mps"], block_rows=256)
-        self.gps_latency = c["gps_latency_s"]
-        self._gps_schedule = _Schedule(1.0 / c["gps_rate_hz"]) if c["gps_rate_hz"] > 0.0 else None
-        # Truth history for the latencies, a ring of (time, dcm as 9 floats, velocity as 3): twice
-        # the longer latency's worth of steps plus a margin, so a caller stepping somewhat faster
-        # than imu_rate_hz is still covered. Plain lists: storing one is a slice, not an array copy.
-        latency = max(self.mag_latency, self.gps_latency if self._gps_schedule else 0.0)
-        self._history: list = [None] * (int(math.ceil(2.0 * latency * self.imu_rate_hz)) + 4)
-        self._history_head = -1
-        self._history_count = 0
-        self._last_time = -math.inf
+        self.mag_latency = state.magLatency = c["mag_latency_s"]
+        state.magSchedule.period = self.mag_period
+        self.gps_latency = state.gpsLatency = c["gps_latency_s"]
+        state.hasGps = c["gps_rate_hz"] > 0.0
+        state.gpsSchedule.period = 1.0 / c["gps_rate_hz"] if state.hasGps else 0.0
+        for field, name in (("truthDcm", "dcm"), ("truthRate", "body_rate"), ("truthAngularAccel", "body_angular_accel"),
+                            ("truthForce", "specific_force"), ("truthAirspeed", "airspeed"),
+                            ("truthVelocity", "velocity_ned")):
+            setattr(state, field, _TRUTH_INDEX[name])
+        # The truth's history for the latencies: twice the longer latency's worth of steps plus a
+        # margin, so a caller stepping somewhat faster than imu_rate_hz is still covered.
+        latency = max(self.mag_latency, self.gps_latency if state.hasGps else 0.0)
+        size = int(math.ceil(2.0 * latency * self.imu_rate_hz)) + 4
+        self._history = (np.zeros(size), np.zeros((size, 9)), np.zeros((size, 3)))
+        state.historyTime, state.historyDcm, state.historyVelocity = (
+            buffer.ctypes.data_as(_DOUBLE_POINTER) for buffer in self._history)
+        state.historySize = size
+        state.historyHead = -1
+        state.lastTime = -math.inf
 
+        library = _library()
+        self._sample_c = library.fastrot_sensor_sample
+        self._attitude_at = library.fastrot_sensor_attitude_at
+        self._velocity_at = library.fastrot_sensor_velocity_at
+        self._state_pointer = ctypes.addressof(state)
         self._sample = SensorSample()
+        self._sample_pointer = self._sample.values.ctypes.data
+        self._truth_values = None
+        self._truth_pointer = None
 
     def sample(self, truth: Truth) -> SensorSample:
         """The readings at `truth.time`; updates and returns the same SensorSample every call."""
+        if truth.values is not self._truth_values:
+            self._truth_values = truth.values
+            self._truth_pointer = truth.values.ctypes.data
         time = float(truth.time)
-        if not time > self._last_time:
-            raise ValueError(f"sensors: sample times must increase, got {time} after {self._last_time}")
-        self._last_time = time
-        state = truth.values.tolist()  # one conversion of the flat truth buffer, then plain floats
-        n = self._imu_noise.next()
-
-        gyro_bias = self.gyro.bias
-        gyro_bias[0] += n[3]
-        gyro_bias[1] += n[4]
-        gyro_bias[2] += n[5]
-        wx, wy, wz = state[_RATE : _RATE + 3]
-        gyro = self.gyro.measure(wx, wy, wz, n[0], n[1], n[2])
-
-        fx, fy, fz = state[_FORCE : _FORCE + 3]
-        if self._has_lever_arm:
-            # f_imu = f + ω̇ × r + ω × (ω × r)
-            rx, ry, rz = self.imu_position
-            ax, ay, az = state[_ANGULAR_ACCEL : _ANGULAR_ACCEL + 3]
-            vx, vy, vz = wy * rz - wz * ry, wz * rx - wx * rz, wx * ry - wy * rx  # ω × r
-            fx += ay * rz - az * ry + wy * vz - wz * vy
-            fy += az * rx - ax * rz + wz * vx - wx * vz
-            fz += ax * ry - ay * rx + wx * vy - wy * vx
-        accel_bias = self.accel.bias
-        accel_bias[0] += n[9]
-        accel_bias[1] += n[10]
-        accel_bias[2] += n[11]
-        values = self._sample.values
-        values[0:6] = gyro + self.accel.measure(fx, fy, fz, n[6], n[7], n[8])
-
-        head = self._history_head + 1
-        if head == len(self._history):
-            head = 0
-        self._history[head] = (time, state[_DCM : _DCM + 9], state[_VELOCITY : _VELOCITY + 3])
-        self._history_head = head
-        if self._history_count < len(self._history):
-            self._history_count += 1
-        if self._mag_schedule.due(time):
-            self._deliver_mag(time)
-        if self._gps_schedule is not None and self._gps_schedule.due(time):
-            self._deliver_gps(time)
-
-        speed = state[_AIRSPEED] + n[12]
-        values[9] = speed if speed >= self._airspeed_threshold else 0.0
+        result = self._sample_c(self._state_pointer, self._truth_pointer, time, self._sample_pointer)
+        if result:
+            self._after_sample(result, time)
         return self._sample
 
-    def _bracket(self, time: float) -> tuple:
-        """(older entry, newer entry, fraction of the way from the older to the newer) of the
-        remembered steps around `time`; one entry twice and fraction 0 at or beyond either end
-        of a history that reaches back to the first truth."""
-        history, size = self._history, len(self._history)
-        newer = history[self._history_head]
-        if time >= newer[0]:
-            return newer, newer, 0.0
-        index = self._history_head
-        for _ in range(self._history_count - 1):
-            index = index - 1 if index > 0 else size - 1
-            older = history[index]
-            if older[0] <= time:
-                return older, newer, (time - older[0]) / (newer[0] - older[0])
-            newer = older
-        if self._history_count < size:
-            return newer, newer, 0.0  # before the first truth: hold the first one
-        raise ValueError(
-            f"sensors: the truth at t = {time} s is older than the remembered history; "
-            f"call sample() once per IMU step at imu_rate_hz = {self.imu_rate_hz}"
-        )
+    def _after_sample(self, result: int, time: float) -> None:
+        state = self._state
+        if result == _ERROR_TIME_ORDER:
+            raise ValueError(f"sensors: sample times must increase, got {time} after {state.lastTime}")
+        if result == _ERROR_HISTORY_SHORT:
+            raise ValueError(
+                f"sensors: the truth at t = {time} s minus the latency is older than the remembered history; "
+                f"call sample() once per IMU step at imu_rate_hz = {self.imu_rate_hz}"
+            )
+        for bit, stream in self._noise.items():
+            if result & bit:
+                stream.refill()
+        if result & _DELIVERED:
+            self._sample.mag_count, self._sample.gps_count = state.magCount, state.gpsCount
 
     def attitude_at(self, time: float) -> np.ndarray:
-        """The truth attitude at `time`, interpolated between the remembered steps either side."""
-        older, newer, fraction = self._bracket(time)
-        if older is newer:
-            return np.reshape(newer[1], (3, 3))
-        return interpolate_rotation(np.reshape(older[1], (3, 3)), np.reshape(newer[1], (3, 3)), fraction)
+        """The truth attitude at `time`, interpolated (at constant body rate) between the
+        remembered steps either side."""
+        attitude = np.empty((3, 3))
+        self._look_up(self._attitude_at, time, attitude)
+        return attitude
 
     def velocity_at(self, time: float) -> list:
         """The truth velocity (NED) at `time`, interpolated linearly between the remembered steps."""
-        older, newer, fraction = self._bracket(time)
-        return [a + fraction * (b - a) for a, b in zip(older[2], newer[2])]
+        velocity = np.empty(3)
+        self._look_up(self._velocity_at, time, velocity)
+        return velocity.tolist()
 
-    def _deliver_mag(self, time: float) -> None:
-        field_body = self.attitude_at(time - self.mag_latency).T @ self.earth_field_ned
-        nx, ny, nz = self._mag_noise.next()
-        bx, by, bz = field_body.tolist()
-        self._sample.values[6:9] = self.mag.measure(bx, by, bz, nx, ny, nz)
-        self._sample.mag_count += 1
-
-    def _deliver_gps(self, time: float) -> None:
-        noise = self._gps_noise.next()
-        self._sample.values[10:13] = [v + n for v, n in zip(self.velocity_at(time - self.gps_latency), noise)]
-        self._sample.gps_count += 1
-
-
-class _Schedule:
-    """Deliveries every `period` from the first sample on: `due(time)` is true at the IMU step that
-    reaches the next scheduled instant (at most once per step; instants missed when the IMU is
-    slower than the sensor are skipped)."""
-
-    def __init__(self, period: float) -> None:
-        self.period = period
-        self.first_time: float | None = None
-        self.next_index = 0
-
-    def due(self, time: float) -> bool:
-        if self.first_time is None:
-            self.first_time = time
-        if time < self.first_time + self.next_index * self.period - 1e-9:
-            return False
-        self.next_index = int(math.floor((time - self.first_time) / self.period + 1e-9)) + 1
-        return True
+    def _look_up(self, function, time: float, out: np.ndarray) -> None:
+        if self._state.historyCount == 0:
+            raise ValueError("sensors: nothing sampled yet")
+        if not function(self._state_pointer, time, out.ctypes.data):
+            raise ValueError(f"sensors: t = {time} s is older than the remembered history")

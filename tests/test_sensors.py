@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from fastrot.plant import STANDARD_GRAVITY, Truth
-from fastrot.sensors import SensorModel, ideal_config, interpolate_rotation
+from fastrot.sensors import SensorModel, ideal_config
 from fastrot.turntable import RPM, Turntable
 
 IMU_RATE = 200.0
@@ -301,15 +301,34 @@ def test_airspeed_noise_and_threshold():
     assert 0.4 < np.mean(at_threshold > 0.0) < 0.6 and at_threshold[at_threshold > 0].min() >= 2.0
 
 
-def test_interpolate_rotation_constant_rate():
+def test_attitude_and_velocity_between_steps_interpolate_at_constant_rate():
     axis = np.array([1.0, 2.0, -0.5]) / np.linalg.norm([1.0, 2.0, -0.5])
 
     def rotation(angle):
         skew = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
         return np.eye(3) + math.sin(angle) * skew + (1 - math.cos(angle)) * skew @ skew
 
-    start = rotation(0.3)
-    np.testing.assert_allclose(interpolate_rotation(start, rotation(0.5), 0.37), rotation(0.3 + 0.37 * 0.2), atol=1e-14)
+    model = SensorModel(ideal_config(), seed=0, imu_rate_hz=100.0)
+    truth = Truth()
+    for step, (angle, north) in enumerate(((0.3, 10.0), (0.5, 12.0))):
+        truth.time = 0.01 * step
+        truth.dcm[...] = rotation(angle)
+        truth.velocity_ned[...] = (north, 0.0, -1.0)
+        model.sample(truth)
+    np.testing.assert_allclose(model.attitude_at(0.0037), rotation(0.3 + 0.37 * 0.2), atol=1e-14)
+    np.testing.assert_allclose(model.velocity_at(0.0037), (10.74, 0.0, -1.0), atol=1e-12)
+    np.testing.assert_array_equal(model.attitude_at(0.02), rotation(0.5))  # beyond the newest: held
+    np.testing.assert_array_equal(model.attitude_at(-1.0), rotation(0.3))  # before the first truth: held
+
+
+def test_a_latency_beyond_the_remembered_history_is_refused():
+    model = SensorModel(dict(ideal_config(), mag_latency_s=0.05), seed=0, imu_rate_hz=100.0)
+    truth = Truth()
+    for step in range(20):
+        truth.time = 0.01 * step
+        model.sample(truth)
+    with pytest.raises(ValueError, match="older than the remembered history"):
+        model.attitude_at(0.0)
 
 
 @pytest.mark.parametrize(

@@ -167,8 +167,8 @@ def test_table_defaults_equal_the_cores_defaults(tmp_path):
 @pytest.mark.slow
 def test_non_editable_install_builds_the_fmu_from_the_installed_package(tmp_path):
     """`pip install .` into a fresh virtual environment (the runtime dependencies come from this
-    machine's site packages; pip fetches only the build backend), then `fastrot fmu build` run far
-    from the checkout: the C sources must have travelled inside the wheel."""
+    machine's site packages; pip fetches only the build backend), then `fastrot fmu build` and the
+    sensor model run far from the checkout: the C sources must have travelled inside the wheel."""
     environment = tmp_path / "venv"
     subprocess.run([sys.executable, "-m", "venv", "--system-site-packages", str(environment)], check=True)
     python = environment / "bin" / "python"
@@ -184,3 +184,9 @@ def test_non_editable_install_builds_the_fmu_from_the_installed_package(tmp_path
                                cwd=tmp_path, env=env, timeout=300)
     assert completed.returncode == 0, completed.stderr
     assert validate_fmu(str(tmp_path / "installed.fmu")) == []
+    # the sensor model's C source travelled too (site-packages has no sensors/ beside fastrot/)
+    sampled = subprocess.run([str(python), "-c", "from fastrot.sensors import SensorModel, ideal_config; from fastrot.plant import Truth; "
+                              "print(SensorModel(ideal_config(), seed=1, imu_rate_hz=200.0).sample(Truth()).accel[2])"],
+                             capture_output=True, text=True, cwd=tmp_path, env=env, timeout=300)
+    assert sampled.returncode == 0, sampled.stderr
+    assert float(sampled.stdout) == -9.80665  # an ideal chip reads the truth

@@ -42,7 +42,8 @@ _GLUE_BY_VERSION = {2: "fmi2_glue.c", 3: "fmi3_glue.c"}
 _TABLE_FILES = ("variables.py", "generate.py")
 _GENERATED_HEADER = "fmu_variables.h"
 _BANK_SOURCE = "fmi2_bank.c"  # importer-side helper, not part of the FMU
-_SENSOR_SOURCE = "sensor_model.c"  # the co-simulation's sensor model, not part of the FMU
+_SENSOR_SOURCES = ("sensor_model.c",)  # the co-simulation's sensor model, not part of the FMU
+_LOOP_SOURCES = ("jsbsim_plant.c",)  # the co-simulation loop's C side
 
 
 class FmuBuildError(RuntimeError):
@@ -165,31 +166,43 @@ def build_bank() -> Path:
     """The shared library of fmu_src/fmi2_bank.c (fastrot.estimator.EstimatorBank steps several
     FMI 2 instances with it), compiled like the FMU and cached the same way."""
     _, glue = _source_directories()
-    return _build_library(glue / _BANK_SOURCE, "fastrot_bank", "the estimator bank",
+    return _build_library([glue / _BANK_SOURCE], "fastrot_bank", "the estimator bank",
                           [f"-I{_fmi_header_directory()}"], BANK_LINK_LIBRARIES)
 
 
 def build_sensor_library() -> Path:
     """The shared library of sensors/sensor_model.c (fastrot.sensors.SensorModel samples with
     it), compiled like the FMU and cached the same way."""
+    return _build_library(_project_sources("sensors", _SENSOR_SOURCES), "fastrot_sensors", "the sensor model", [], ())
+
+
+def build_loop_library() -> Path:
+    """The shared library of loop/ (JSBSim stepped from C, fastrot.glider; the co-simulation's
+    steps, fastrot.cosim), compiled like the FMU and cached the same way."""
+    return _build_library(_project_sources("loop", _LOOP_SOURCES), "fastrot_loop", "the co-simulation loop", [], ())
+
+
+def _project_sources(folder: str, names: tuple[str, ...]) -> list[Path]:
+    """The C sources `names` of the project folder `folder`: inside an installed wheel
+    (fastrot/csrc/FOLDER), or in the checkout next to the package."""
     package = Path(__file__).resolve().parent
-    for directory in (package / "csrc" / "sensors", package.parent / "sensors"):
-        if (directory / _SENSOR_SOURCE).is_file():
-            return _build_library(directory / _SENSOR_SOURCE, "fastrot_sensors", "the sensor model", [], ())
-    raise FmuBuildError("cannot find the sensor model's C source (sensors/) in the checkout "
-                        "or the installed fastrot package")
+    for directory in (package / "csrc" / folder, package.parent / folder):
+        if all((directory / name).is_file() for name in names):
+            return [directory / name for name in names]
+    raise FmuBuildError(f"cannot find the C sources of {folder}/ in the checkout or the installed fastrot package")
 
 
-def _build_library(source: Path, stem: str, what: str, include: list[str], link: tuple[str, ...]) -> Path:
+def _build_library(sources: list[Path], stem: str, what: str, include: list[str], link: tuple[str, ...]) -> Path:
     compiler = _compiler()
-    key = _build_key(2, [*compiler, *include, *link], [source])
+    key = _build_key(2, [*compiler, *include, *link], sources)
     library = cache_directory() / stem.removeprefix("fastrot_") / key / f"lib{stem}{fmpy.sharedLibraryExtension}"
     if library.is_file():
         return library
     library.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=library.parent) as staging:
         built = Path(staging) / library.name
-        command = [*compiler, *COMPILE_FLAGS, *include, str(source), "-o", str(built), *LINK_LIBRARIES, *link]
+        command = [*compiler, *COMPILE_FLAGS, *include, *(str(source) for source in sources), "-o", str(built),
+                   *LINK_LIBRARIES, *link]
         _run_compiler(command, what)
         _publish(built, library)
     return library

@@ -5,10 +5,16 @@ the attitude) let its own attitude drift by degrees from its own rates within se
 which would be blamed on the estimator under test. Adams-Bashforth 2 for the rates and Buss'
 second-order Lie-group integrator for the attitude, at 400 Hz, keep it within hundredths of a
 degree (tests/test_glider.py measures exactly that).
+
+The physics steps and the truth reads run in C (loop/jsbsim_plant.c) on the C++ objects behind
+the jsbsim module's Python ones, where this wheel's layout is the one checked for (JSBSimGlider
+says how); elsewhere in Python, through the module's API, with the same result.
 """
 
 from __future__ import annotations
 
+import ctypes
+import functools
 import math
 import pathlib
 import struct
@@ -55,6 +61,9 @@ _READ_PROPERTIES = (
 _TRUTH_ORDER = ("dcm", "body_rate", "body_angular_accel", "specific_force", "velocity_ned", "position_ned",
                 "latitude", "longitude", "altitude", "height_agl", "airspeed", "alpha", "beta")
 
+#: the statuses of loop/jsbsim_plant.c, in its numbering
+_STATUS_CODES = (PlantStatus.RUNNING, PlantStatus.GROUND_IMPACT, PlantStatus.DIVERGED)
+
 #: beyond these the state is treated as diverged rather than as flight
 MAX_BODY_RATE = 100.0  # rad/s (5700 deg/s)
 MAX_AIRSPEED = 250.0  # m/s
@@ -97,10 +106,20 @@ class JSBSimGlider(Plant):
     `pitch_deg - flight_path_deg` is the initial angle of attack (wings level). Body axes are the
     model's: x on the zero-lift line of its rolling dive, turned 2.5 deg nose-up from the wing chord
     (aircraft/fastrot_glider/README.md), so a zero-lift dive starts at pitch = flight path.
+
+    `native`: step JSBSim and read the truth from C (loop/jsbsim_plant.c), through the jsbsim
+    module's exported C++ members FGFDMExec::Run() and SGPropertyNode::getDoubleValue(), on the
+    C++ objects its Python objects hold. Their places are this wheel's (Cython's object layout,
+    checked on jsbsim 1.3.3): the FGFDMExec's pointer, held twice (as FGJSBBase and as FGFDMExec), and each
+    property node's, the same in two Python objects of one node and different for each property;
+    the truth read from C must then be the one read through the Python API, to the bit. None (default): natively where all that
+    holds, else in Python (`native` is then None); True: natively or a RuntimeError; False: in
+    Python. After construction `native` is the C plant in use, or None. The co-simulation loop
+    steps a native plant itself (fastrot.cosim).
     """
 
     def __init__(self, initial: dict | None = None, physics_rate_hz: float = 400.0,
-                 aircraft: str = "fastrot_glider") -> None:
+                 aircraft: str = "fastrot_glider", native: bool | None = None) -> None:
         super().__init__()
         state = dict(INITIAL_DEFAULTS)
         for key, value in (initial or {}).items():
@@ -139,6 +158,10 @@ class JSBSimGlider(Plant):
         self._radius_north, radius_east = _wgs84_radii(self._start_latitude)
         self._radius_east_scaled = radius_east * math.cos(self._start_latitude)
         self._read_truth()
+        self.native = self._bind_native() if native is not False else None
+        if native and self.native is None:
+            raise RuntimeError("JSBSimGlider: this jsbsim module's C++ objects cannot be stepped from C "
+                               f"(jsbsim {jsbsim.__version__}: {self._native_refusal})")
 
     def _set_initial_conditions(self, state: dict) -> None:
         fdm = self.fdm
@@ -196,6 +219,47 @@ class JSBSimGlider(Plant):
         for name, first, shape in TRUTH_LAYOUT:
             self._truth_scale[first:first + int(np.prod(shape))] = factors.get(name, 1.0)
 
+    def _bind_native(self):
+        """The C plant (a _JSBSimPlant) on this glider's JSBSim, or None with the reason in
+        `_native_refusal`."""
+        refusal = _native_layout_refusal(self.fdm)
+        library = _native_library() if refusal is None else None
+        if refusal is None:
+            manager = self.fdm.get_property_manager()
+            nodes = []
+            for name in _READ_PROPERTIES:
+                first, second = manager.get_node(name, False), manager.get_node(name, False)
+                pointer = _held_pointer(first, _NODE_BASICSIZE, _NODE_POINTER_OFFSET)
+                if pointer is None or pointer != _held_pointer(second, _NODE_BASICSIZE, _NODE_POINTER_OFFSET):
+                    refusal = f"no property node pointer where expected in {type(first).__name__}"
+                    break
+                nodes.append(pointer)
+            if refusal is None and len(set(nodes)) != len(nodes):  # one pointer per property, or not a node's
+                refusal = "property nodes of different names share a pointer"
+        if refusal is not None:
+            self._native_refusal = refusal
+            return None
+        plant = _JSBSimPlant()
+        plant.run, plant.getDouble = library.jsbsim_run, library.jsbsim_get_double
+        plant.fdm = _held_pointer(self.fdm, _FDM_BASICSIZE, _FDM_POINTER_OFFSET)
+        plant.nodes[:] = nodes
+        plant.dt, plant.steps = self.dt, self._steps
+        plant.startLatitude, plant.startLongitude = self._start_latitude, self._start_longitude
+        plant.startAltitude = self._start_altitude
+        plant.radiusNorth, plant.radiusEastScaled = self._radius_north, self._radius_east_scaled
+        plant.truthScale[:] = self._truth_scale.tolist()
+        plant.feet, plant.maxAirspeed, plant.maxBodyRate = FEET, MAX_AIRSPEED, MAX_BODY_RATE
+        plant.status = _STATUS_CODES.index(self.status)
+        read = np.empty(TRUTH_SIZE)
+        library.fastrot_jsbsim_read_truth(ctypes.byref(plant), read.ctypes.data)
+        if not (np.array_equal(read, self.truth.values) and plant.simTime == self.truth.time):
+            self._native_refusal = "the truth read from C is not the one read through the Python API"
+            return None
+        self._advance_native = library.fastrot_jsbsim_advance
+        self._native_pointer = ctypes.addressof(plant)
+        self._truth_pointer = self.truth.values.ctypes.data
+        return plant
+
     def _read_truth(self) -> None:
         raw = [get() for get in self._getters]
         (p, q, r, p_dot, q_dot, r_dot, force_x, force_y, force_z, v_north, v_east, v_down, latitude,
@@ -232,6 +296,10 @@ class JSBSimGlider(Plant):
 
         Stops at the step where the ground is hit or the state diverges; after that it does nothing.
         """
+        if self.native is not None:
+            self.status = _STATUS_CODES[self._advance_native(self._native_pointer, time, self._truth_pointer)]
+            self.truth.time = self.native.simTime
+            return self.status
         if self.status is not PlantStatus.RUNNING:
             return self.status
         target_steps = math.floor(time / self.dt + 1e-9)
@@ -268,3 +336,67 @@ def _wgs84_radii(latitude: float) -> tuple[float, float]:
     meridian = semi_major * (1.0 - eccentricity_squared) / denominator**1.5
     prime_vertical = semi_major / math.sqrt(denominator)
     return meridian, prime_vertical
+
+
+# Where this jsbsim wheel's Python objects hold their C++ pointers (jsbsim/_jsbsim.pyx: Cython lays
+# out an object as its PyObject header, 16 bytes, then its C fields, the base class's first).
+# FGFDMExec(FGJSBBase): `FGJSBBase *baseptr` at 16, `FGFDMExec *thisptr` at 24, a dict; FGFDMExec
+# derives from FGJSBBase alone, so both point to the same object.
+_FDM_BASICSIZE, _FDM_BASE_OFFSET, _FDM_POINTER_OFFSET = 40, 16, 24
+# FGPropertyNode: a virtual-table pointer (it has C-level methods), then `SGSharedPtr<SGPropertyNode>
+# thisptr`, whose one field is the node's address.
+_NODE_BASICSIZE, _NODE_POINTER_OFFSET = 32, 24
+# the Itanium-mangled names of the two C++ members loop/jsbsim_plant.c calls
+_RUN_SYMBOL = "_ZN6JSBSim9FGFDMExec3RunEv"  # bool JSBSim::FGFDMExec::Run()
+_GET_DOUBLE_SYMBOL = "_ZNK14SGPropertyNode14getDoubleValueEv"  # double SGPropertyNode::getDoubleValue() const
+
+
+class _JSBSimPlant(ctypes.Structure):
+    """loop/jsbsim_plant.c's JSBSimPlant, field by field (checked against its size when loaded)."""
+
+    _fields_ = [("run", ctypes.c_void_p), ("getDouble", ctypes.c_void_p), ("fdm", ctypes.c_void_p),
+                ("nodes", ctypes.c_void_p * len(_READ_PROPERTIES)), ("dt", ctypes.c_double),
+                ("steps", ctypes.c_int64), ("status", ctypes.c_int64),
+                ("startLatitude", ctypes.c_double), ("startLongitude", ctypes.c_double),
+                ("startAltitude", ctypes.c_double), ("radiusNorth", ctypes.c_double),
+                ("radiusEastScaled", ctypes.c_double), ("truthScale", ctypes.c_double * TRUTH_SIZE),
+                ("feet", ctypes.c_double), ("maxAirspeed", ctypes.c_double), ("maxBodyRate", ctypes.c_double),
+                ("simTime", ctypes.c_double)]
+
+
+def _held_pointer(wrapper, basicsize: int, offset: int) -> int | None:
+    """The pointer a jsbsim Python object holds at `offset`, if its type has the expected size."""
+    if type(wrapper).__basicsize__ != basicsize:
+        return None
+    return ctypes.c_void_p.from_address(id(wrapper) + offset).value
+
+
+def _native_layout_refusal(fdm) -> str | None:
+    """Why JSBSim cannot be stepped from C through this module, or None."""
+    module = ctypes.CDLL(jsbsim._jsbsim.__file__)
+    if not all(hasattr(module, symbol) for symbol in (_RUN_SYMBOL, _GET_DOUBLE_SYMBOL)):
+        return "the module does not export FGFDMExec::Run and SGPropertyNode::getDoubleValue"
+    pointer = _held_pointer(fdm, _FDM_BASICSIZE, _FDM_POINTER_OFFSET)
+    if not pointer or pointer != _held_pointer(fdm, _FDM_BASICSIZE, _FDM_BASE_OFFSET):
+        return f"no FGFDMExec pointer where expected in {type(fdm).__name__}"
+    return None
+
+
+@functools.cache
+def _native_library():
+    """loop/jsbsim_plant.c, with the jsbsim module's two members (as `jsbsim_run` and
+    `jsbsim_get_double`). A PyDLL, so the GIL stays held: JSBSim may log through Python."""
+    from fastrot.fmu import build_loop_library
+
+    library = ctypes.PyDLL(str(build_loop_library()))
+    library.fastrot_jsbsim_plant_size.restype = ctypes.c_size_t
+    if library.fastrot_jsbsim_plant_size() != ctypes.sizeof(_JSBSimPlant):
+        raise RuntimeError("fastrot.glider._JSBSimPlant no longer matches loop/jsbsim_plant.c's JSBSimPlant")
+    library.fastrot_jsbsim_read_truth.argtypes = (ctypes.c_void_p, ctypes.c_void_p)
+    library.fastrot_jsbsim_read_truth.restype = None
+    library.fastrot_jsbsim_advance.argtypes = (ctypes.c_void_p, ctypes.c_double, ctypes.c_void_p)
+    library.fastrot_jsbsim_advance.restype = ctypes.c_int
+    module = ctypes.CDLL(jsbsim._jsbsim.__file__)
+    library.jsbsim_run = ctypes.cast(getattr(module, _RUN_SYMBOL), ctypes.c_void_p).value
+    library.jsbsim_get_double = ctypes.cast(getattr(module, _GET_DOUBLE_SYMBOL), ctypes.c_void_p).value
+    return library

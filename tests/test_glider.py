@@ -300,9 +300,10 @@ def test_specific_force_is_what_jsbsim_reports_at_the_eyepoint_on_the_cg():
     assert np.linalg.norm(previous) == pytest.approx(GRAVITY, rel=0.1)  # drag ~ weight at terminal speed
 
 
-def test_ground_impact_ends_the_run_with_a_status():
+@pytest.mark.parametrize("native", [True, False])
+def test_ground_impact_ends_the_run_with_a_status(native):
     glider = JSBSimGlider({"altitude_m": 120.0, "terrain_elevation_m": 100.0, "airspeed_mps": 20.0,
-                           "flight_path_deg": -45.0, "pitch_deg": -45.0})
+                           "flight_path_deg": -45.0, "pitch_deg": -45.0}, native=native)
     glider.set_controls(0.0, -0.5, 0.0)
     assert glider.advance(10.0) is PlantStatus.GROUND_IMPACT
     assert glider.status is PlantStatus.GROUND_IMPACT
@@ -313,13 +314,51 @@ def test_ground_impact_ends_the_run_with_a_status():
     assert glider.truth.time == impact_time  # nothing runs after the end
 
 
-def test_a_non_finite_state_ends_the_run_as_diverged():
-    glider = JSBSimGlider()
+@pytest.mark.parametrize("native", [True, False])
+def test_a_non_finite_state_ends_the_run_as_diverged(native):
+    glider = JSBSimGlider(native=native)
     glider.fdm["fcs/aileron-cmd-norm"] = math.nan  # past set_controls' checks, straight into JSBSim
     assert glider.advance(1.0) is PlantStatus.DIVERGED
     time = glider.truth.time
     assert glider.advance(2.0) is PlantStatus.DIVERGED
     assert glider.truth.time == time
+
+
+def test_jsbsim_stepped_from_c_gives_the_python_api_s_truth_to_the_bit():
+    """The native plant (loop/jsbsim_plant.c) against the one read through jsbsim's Python API, in
+    a flight with changing controls down to the ground."""
+    initial = {"altitude_m": 160.0, "terrain_elevation_m": 100.0, "airspeed_mps": 25.0, "flight_path_deg": -30.0,
+               "pitch_deg": -30.0}
+    native, python = JSBSimGlider(initial), JSBSimGlider(initial, native=False)
+    assert native.native is not None and python.native is None  # this wheel's layout is the one checked for
+    for k in range(1, 10_000):
+        time = k / 200.0
+        if k % 5 == 0:
+            controls = (0.8 * math.sin(time), 0.3 * math.cos(2.0 * time) - 0.2, 0.2 * math.sin(3.0 * time))
+            native.set_controls(*controls)
+            python.set_controls(*controls)
+        status = native.advance(time)
+        assert python.advance(time) is status
+        np.testing.assert_array_equal(native.truth.values, python.truth.values)
+        assert native.truth.time == python.truth.time
+        if status is not PlantStatus.RUNNING:
+            break
+    assert status is PlantStatus.GROUND_IMPACT and native.native.steps == python._steps
+
+
+def test_a_jsbsim_whose_objects_are_laid_out_otherwise_is_stepped_in_python(monkeypatch):
+    import fastrot.glider as glider_module
+
+    monkeypatch.setattr(glider_module, "_FDM_BASICSIZE", 48)  # as if the wheel's FGFDMExec had grown
+    with pytest.raises(RuntimeError, match="cannot be stepped from C.*no FGFDMExec pointer"):
+        JSBSimGlider(native=True)
+    glider = JSBSimGlider()
+    assert glider.native is None
+    assert glider.advance(1.0) is PlantStatus.RUNNING and glider.truth.time == pytest.approx(1.0)
+    monkeypatch.setattr(glider_module, "_FDM_BASICSIZE", 40)
+    monkeypatch.setattr(glider_module, "_NODE_POINTER_OFFSET", 16)  # the class's virtual-table pointer instead
+    glider = JSBSimGlider()
+    assert glider.native is None and "share a pointer" in glider._native_refusal
 
 
 def test_advance_runs_whole_physics_steps():

@@ -19,6 +19,10 @@ Order of operations at IMU sample k (time t_k = k / imu_rate):
    telemetry waits before it reads their rows, and the run waits for them at its end. Each gets
    the same FMI calls in the same order as if it were stepped in step 4.
 
+Between two controller ticks steps 1, 2, 4 and 5 run in C (loop/cosim_loop.c, through `_Steps`),
+with the plant, sensor model, bank and recorder of the Python objects; for a plant that Python
+advances (the turntable) one step at a time, around its `advance`.
+
 So the estimate for t_k is built from the samples up to t_(k-1) (the gyro integrated over the
 interval that ends at t_k), it is compared with the truth of the same instant, and the controller
 acts on it at once; the plant sees each command one physics step after the sample it came from.
@@ -86,45 +90,157 @@ def shared_zeros(shape, dtype=np.float64) -> np.ndarray:
     return np.frombuffer(mmap.mmap(-1, max(size, 1)), dtype=dtype, count=int(np.prod(shape))).reshape(shape)
 
 
+class _CosimLoop(ctypes.Structure):
+    """loop/cosim_loop.c's CosimLoop, field by field (checked against its size when loaded)."""
+
+    _fields_ = [(name, ctypes.c_void_p) for name in
+                ("advance", "plant", "truth", "sample", "sensors", "sampleValues", "magCount", "gpsCount",
+                 "bankStep", "bank")] + [
+        ("count", ctypes.c_size_t)] + [(name, ctypes.c_void_p) for name in
+        ("components", "times", "haveCounts", "lastCounts", "outputs", "records", "statuses")] + [
+        ("h", ctypes.c_double), ("counts", ctypes.c_int32 * 2)] + [(name, ctypes.c_void_p) for name in
+        ("timeColumn", "phaseColumn", "magColumn", "gpsColumn")] + [
+        ("copyCount", ctypes.c_int64), ("copySources", ctypes.c_void_p * 4), ("copyTables", ctypes.c_void_p * 4),
+        ("copyWidths", ctypes.c_int64 * 4)] + [(name, ctypes.c_int64) for name in
+        ("phaseIndex", "sampledStep", "recordedRows", "plantStatus", "sampleResult", "bankResult")]
+
+
+# loop/cosim_loop.c's reasons for stopping
+_STOP_PLANT, _STOP_SENSORS, _STOP_BANK = 1, 2, 3
+
+
+def _loop_functions():
+    from fastrot.fmu import loop_library
+
+    library = loop_library()
+    library.fastrot_loop_size.restype = ctypes.c_size_t
+    if library.fastrot_loop_size() != ctypes.sizeof(_CosimLoop):
+        raise RuntimeError("fastrot.cosim._CosimLoop no longer matches loop/cosim_loop.c's CosimLoop")
+    functions = (library.fastrot_loop_sample, library.fastrot_loop_record, library.fastrot_loop_fly)
+    for function in functions:
+        function.restype = ctypes.c_int
+    library.fastrot_loop_sample.argtypes = library.fastrot_loop_record.argtypes = (ctypes.c_void_p, ctypes.c_int64)
+    library.fastrot_loop_fly.argtypes = (ctypes.c_void_p, ctypes.c_int64, ctypes.c_int64)
+    return functions
+
+
+class _Steps:
+    """Steps 1, 2, 4 and 5 of the module docstring's order, from C (loop/cosim_loop.c), on the
+    run's plant, sensor model, flown estimator's bank and recorder: `sample(k)` (steps 1-2),
+    `record(k)` (4-5), and `fly(k, to)`, everything from recording step k to sampling step `to`.
+    `sampled` is the last step sampled, `recorded` the rows recorded; a plant that stops is
+    returned as its status, a sensor's or the estimator's error raised (`step` then says where)."""
+
+    def __init__(self, plant: Plant, sensors, bank, recorder: "Recorder", copies: list, imu_dt: float,
+                 sampled: int) -> None:
+        self._sample_step, self._record_step, self._fly = _loop_functions()
+        loop = self._loop = _CosimLoop()
+        self._plant, self._sensors, self._bank = plant, sensors, bank
+        self._native = getattr(plant, "advance_arguments", None)
+        if self._native is not None:
+            loop.advance, loop.plant = self._native
+        loop.truth = plant.truth.values.ctypes.data
+        loop.sample, loop.sensors, loop.sampleValues, loop.magCount, loop.gpsCount = sensors.sample_arguments
+        (loop.bankStep, loop.bank, loop.count, loop.components, loop.times, loop.haveCounts, loop.lastCounts,
+         loop.outputs, loop.records, loop.statuses) = bank.step_arguments
+        loop.h = self.imu_dt = imu_dt
+        loop.timeColumn, loop.phaseColumn, loop.magColumn, loop.gpsColumn = (
+            column.ctypes.data for column in (recorder.time, recorder.phase_index, recorder.mag_count,
+                                              recorder.gps_count))
+        self._copies = copies  # kept alive with the pointers to them
+        loop.copyCount = len(copies)
+        for index, (source, table) in enumerate(copies):
+            loop.copySources[index], loop.copyTables[index] = source.ctypes.data, table.ctypes.data
+            loop.copyWidths[index] = source.size
+        loop.sampledStep = self.step = sampled  # the steps up to `sampled` are sampled already
+        self._pointer = ctypes.addressof(loop)
+
+    @property
+    def sampled(self) -> int:
+        return self._loop.sampledStep
+
+    @property
+    def recorded(self) -> int:
+        return self._loop.recordedRows
+
+    def set_phase(self, index: int) -> None:
+        self._loop.phaseIndex = index
+
+    def sample(self, k: int) -> PlantStatus | None:
+        self.step = k
+        if self._native is None:
+            status = self._plant.advance(k * self.imu_dt)
+            if status is not PlantStatus.RUNNING:
+                return status
+        return self._settle(self._sample_step(self._pointer, k))
+
+    def record(self, k: int) -> None:
+        self.step = k
+        self._settle(self._record_step(self._pointer, k))
+
+    def fly(self, k: int, to: int) -> PlantStatus | None:
+        """Record step k, then sample and record the steps after it, sampling `to` last (its
+        controller tick comes before its record). Returns the plant's status if it stopped."""
+        if self._native is None:
+            self.record(k)
+            for step in range(k + 1, to + 1):
+                status = self.sample(step)
+                if status is not None:
+                    return status
+                if step < to:
+                    self.record(step)
+            return None
+        while True:
+            stop = self._fly(self._pointer, k, to)
+            self.step = self._loop.recordedRows if stop == _STOP_BANK else self._loop.sampledStep + 1
+            status = self._settle(stop)
+            if status is not None or self.sampled == to:
+                return status
+            k = self.sampled  # a noise block was refilled: go on from the sampled step
+
+    def _settle(self, stop: int) -> PlantStatus | None:
+        loop = self._loop
+        if stop == _STOP_PLANT:
+            return self._plant.advance(self.step * self.imu_dt)  # the stopped plant's status, brought up to date
+        if stop == _STOP_SENSORS:
+            self._sensors.settle(loop.sampleResult, self.step * self.imu_dt)
+        elif stop == _STOP_BANK:
+            from fastrot.estimator import EstimatorError
+
+            raise EstimatorError(self._bank.failure_message(loop.bankResult, self.imu_dt))
+        return None
+
+
 class Recorder:
     """Preallocated time series filled one row per step from flat source buffers.
 
-    Each channel copies one whole buffer per step (one NumPy call), and is split into the named
-    keys of docs/run-folder.md only when the series is exported. A channel made with `table` is
-    filled by someone else (the estimator bank, from C); `record` counts its row too. The tables
-    are in shared memory (shared_zeros).
+    The loop (`_Steps`, from C) fills row k: the time, phase index and sample counters, and a copy
+    of each `add`ed channel's source; `count` says how many rows are filled. A channel made with
+    `table` is filled by someone else (the estimator bank, from C). Channels are split into the
+    named keys of docs/run-folder.md only when the series is exported. The tables are in shared
+    memory (shared_zeros).
     """
 
     def __init__(self, rows: int) -> None:
         self.rows = rows
         self.count = 0
         self._channels: list[tuple[str, tuple, np.ndarray]] = []
-        self._copies: list[tuple[np.ndarray, np.ndarray]] = []  # (source, table) copied by record
+        self.copies: list[tuple[np.ndarray, np.ndarray]] = []  # (source, table): row k copies source at step k
         self.time = shared_zeros(rows)
         self.phase_index = shared_zeros(rows, dtype=np.int16)
         self.mag_count = shared_zeros(rows, dtype=np.int64)
         self.gps_count = shared_zeros(rows, dtype=np.int64)
 
     def add(self, prefix: str, layout: tuple, source: np.ndarray) -> np.ndarray:
-        """A channel copied from `source` at each `record`; returns its table."""
+        """A channel copied from `source` at each step; returns its table."""
         table = self.table(prefix, layout, source.size, source.dtype)
-        self._copies.append((source, table))
+        self.copies.append((source, table))
         return table
 
     def table(self, prefix: str, layout: tuple, width: int, dtype=np.float64) -> np.ndarray:
         table = shared_zeros((self.rows, width), dtype=dtype)
         self._channels.append((prefix, layout, table))
         return table
-
-    def record(self, time_s: float, phase_index: int, mag_count: int, gps_count: int) -> None:
-        row = self.count
-        self.time[row] = time_s
-        self.phase_index[row] = phase_index
-        self.mag_count[row] = mag_count
-        self.gps_count[row] = gps_count
-        for source, table in self._copies:
-            table[row] = source
-        self.count = row + 1
 
     def columns(self, rows: int | None = None) -> dict[str, np.ndarray]:
         """The named keys of docs/run-folder.md as views of the first `rows` rows (all of them by
@@ -263,10 +379,14 @@ def simulate(
 
     status, reason = Status.COMPLETED, "all phases flown"
     wall_start = time.perf_counter()
-    k = 0
+    steps = None
     try:
         recorder.add("truth_", TRUTH_LAYOUT, truth.values)
         recorder.add("control_", CONTROL_LAYOUT, controls)
+        plant_status = plant.advance(0.0)  # step 0 in Python: its sample lays out the sensors' table
+        truth.time = 0.0
+        sample = sensors.sample(truth)
+        samples = recorder.add("sensor_", SENSOR_LAYOUT, sample.values)
         # the banks write each estimator's outputs for t_k into row k, from C, before it steps
         def tables(prefixes, instances):
             return [recorder.table(prefix, instance.output_layout, instance.outputs.size)
@@ -275,25 +395,18 @@ def simulate(
         bank.record_into(tables(["est_"], [estimator]))
         if shadow_bank is not None:
             shadow_bank.record_into(tables([f"shadow__{name}__" for name in shadows], shadows.values()))
-        for k in range(max_steps):
-            t = k * imu_dt
-            plant_status = plant.advance(t)
-            if plant_status is not PlantStatus.RUNNING:
-                status, reason = plant_status.value, f"plant stopped at t = {t:.3f} s: {plant_status.value}"
-                break
-            truth.time = t
-            sample = sensors.sample(truth)
-            if k == 0:
-                samples = recorder.add("sensor_", SENSOR_LAYOUT, sample.values)
-                # the flown estimator reads the sample straight from the sensor model's buffer,
-                # the shadows its recorded copy
-                sample_pointer = ctypes.c_void_p(sample.values.ctypes.data)
-                if telemetry is not None:  # first: it may fork a log process, best done before any thread
-                    telemetry.start(recorder.columns(), shadow_names,
-                                    wait_for_rows=shadow_bank.wait if shadow_bank is not None else None)
-                if shadow_bank is not None:
-                    shadow_bank.start(samples, recorder.mag_count, recorder.gps_count, imu_dt)
+        if telemetry is not None:  # first: it may fork a log process, best done before any thread
+            telemetry.start(recorder.columns(), shadow_names,
+                            wait_for_rows=shadow_bank.wait if shadow_bank is not None else None)
+        if shadow_bank is not None:  # the flown estimator reads the sensor model's buffer, the shadows its records
+            shadow_bank.start(samples, recorder.mag_count, recorder.gps_count, imu_dt)
+        steps = _Steps(plant, sensors, bank, recorder, recorder.copies, imu_dt, sampled=0)
+        published = told = 0
+        k = 0
+        while plant_status is PlantStatus.RUNNING:
             if k % controller_every == 0:
+                t = k * imu_dt
+                truth.time = t
                 if not clock.advance(t, signal):
                     break
                 phase = clock.phase
@@ -310,19 +423,34 @@ def simulate(
                 if recoveries and recoveries[-1][1] is None and controller.recovered_time is not None:
                     recoveries[-1][1] = controller.recovered_time
                 plant.set_controls(controls[0], controls[1], controls[2])
-            bank.step_buffer(sample_pointer, sample.mag_count, imu_dt, sample.gps_count, record_row=k)
-            recorder.record(t, clock.index, sample.mag_count, sample.gps_count)
-            if shadow_bank is not None and recorder.count % SHADOW_PUBLISH_ROWS == 0:
-                shadow_bank.publish(recorder.count)
+                steps.set_phase(clock.index)
+            # record k, then sample up to the next tick (or the last step, recorded next time round)
+            stopped = steps.fly(k, min(k - k % controller_every + controller_every, max_steps - 1))
+            recorder.count = steps.recorded
+            if shadow_bank is not None and recorder.count - published >= SHADOW_PUBLISH_ROWS:
+                published = recorder.count
+                shadow_bank.publish(published)
             if telemetry is not None:
-                telemetry.update(t, k, clock.phase.name)
-            if progress is not None and k % 2000 == 0:
-                progress(k / max_steps)
+                telemetry.update_rows(told, recorder.count, imu_dt, clock.phase.name)
+                told = recorder.count
+            if progress is not None and recorder.count % 2000 < controller_every:
+                progress(recorder.count / max_steps)
+            if stopped is not None:
+                plant_status = stopped
+            elif recorder.count == max_steps:
+                break
+            k = steps.sampled
+        if plant_status is not PlantStatus.RUNNING:
+            t = steps.step * imu_dt
+            status, reason = plant_status.value, f"plant stopped at t = {t:.3f} s: {plant_status.value}"
     except KeyboardInterrupt as interrupt:  # Ctrl-C, or the CLI's SIGTERM handler
-        status, reason = Status.INTERRUPTED, f"interrupted ({interrupt or 'Ctrl-C'}) at t = {k * imu_dt:.3f} s"
+        at = steps.step if steps is not None else 0
+        status, reason = Status.INTERRUPTED, f"interrupted ({interrupt or 'Ctrl-C'}) at t = {at * imu_dt:.3f} s"
     except Exception as error:  # a run never loses its data: record why it ended instead
-        status, reason = Status.ERROR, _error_reason(error, k * imu_dt)
+        status, reason = Status.ERROR, _error_reason(error, (steps.step if steps is not None else 0) * imu_dt)
     finally:
+        if steps is not None:
+            recorder.count = steps.recorded  # rows the C side completed before an interruption
         if shadow_bank is not None:
             shadow_bank.stop(recorder.count)  # every recorded row gets its shadow estimates
         wall_time = time.perf_counter() - wall_start

@@ -572,10 +572,26 @@ class EstimatorBank:
         failed = self._step(self._bank_pointer, self._count, self._components, self._times,
                             self._have_counts, self._last_counts, self._outputs, self._records,
                             ctypes.c_size_t(record_row), values_pointer, counts, h_argument, self._statuses)
-        if failed >= 0:
-            raise EstimatorError(self._step_failure(failed, h))
+        if failed != -1:
+            raise EstimatorError(self.failure_message(failed, h))
+
+    @property
+    def step_arguments(self) -> tuple:
+        """For a caller that steps the bank from C (fastrot.cosim): the address of
+        fastrot_bank_step and its arguments up to `records`, in its order; a failed step's index
+        goes to `failure_message`."""
+        if self._record_rows == 0:
+            raise RuntimeError("EstimatorBank: record_into() first")
+        return (ctypes.cast(self._step, ctypes.c_void_p).value, ctypes.addressof(self._bank), self._count.value,
+                ctypes.addressof(self._components), ctypes.addressof(self._times), ctypes.addressof(self._have_counts),
+                ctypes.addressof(self._last_counts), ctypes.addressof(self._outputs), ctypes.addressof(self._records),
+                ctypes.addressof(self._statuses))
+
+    def failure_message(self, failed: int, h: float) -> str:
+        """What to say of a step that returned `failed` (an instance's index, or -2)."""
         if failed == -2:
-            raise EstimatorError("EstimatorBank: more Boolean or Integer outputs than fmi2_bank.c holds")
+            return "EstimatorBank: more Boolean or Integer outputs than fmi2_bank.c holds"
+        return self._step_failure(failed, h)
 
     def _step_failure(self, index: int, h: float) -> str:
         """What to say of estimator `index`'s refused step (its own log line included)."""

@@ -11,6 +11,8 @@ or inside the installed package (`pip install .` puts them under fastrot/csrc/).
 
 from __future__ import annotations
 
+import ctypes
+import functools
 import hashlib
 import importlib.util
 import itertools
@@ -43,7 +45,7 @@ _TABLE_FILES = ("variables.py", "generate.py")
 _GENERATED_HEADER = "fmu_variables.h"
 _BANK_SOURCE = "fmi2_bank.c"  # importer-side helper, not part of the FMU
 _SENSOR_SOURCES = ("sensor_model.c",)  # the co-simulation's sensor model, not part of the FMU
-_LOOP_SOURCES = ("jsbsim_plant.c",)  # the co-simulation loop's C side
+_LOOP_SOURCES = ("jsbsim_plant.c", "cosim_loop.c")  # the co-simulation loop's C side
 
 
 class FmuBuildError(RuntimeError):
@@ -180,6 +182,13 @@ def build_loop_library() -> Path:
     """The shared library of loop/ (JSBSim stepped from C, fastrot.glider; the co-simulation's
     steps, fastrot.cosim), compiled like the FMU and cached the same way."""
     return _build_library(_project_sources("loop", _LOOP_SOURCES), "fastrot_loop", "the co-simulation loop", [], ())
+
+
+@functools.cache
+def loop_library() -> ctypes.PyDLL:
+    """build_loop_library(), loaded once. A PyDLL: its calls keep the GIL, as JSBSim may log
+    through Python while it steps."""
+    return ctypes.PyDLL(str(build_loop_library()))
 
 
 def _project_sources(folder: str, names: tuple[str, ...]) -> list[Path]:

@@ -260,6 +260,15 @@ class JSBSimGlider(Plant):
         self._truth_pointer = self.truth.values.ctypes.data
         return plant
 
+    @property
+    def advance_arguments(self) -> tuple[int, int] | None:
+        """For a caller that advances the plant from C (fastrot.cosim): the addresses of
+        fastrot_jsbsim_advance and of the C plant, or None when the glider flies in Python. After
+        such calls, `advance` brings `status` and `truth.time` up to date."""
+        if self.native is None:
+            return None
+        return ctypes.cast(self._advance_native, ctypes.c_void_p).value, self._native_pointer
+
     def _read_truth(self) -> None:
         raw = [get() for get in self._getters]
         (p, q, r, p_dot, q_dot, r_dot, force_x, force_y, force_z, v_north, v_east, v_down, latitude,
@@ -385,10 +394,10 @@ def _native_layout_refusal(fdm) -> str | None:
 @functools.cache
 def _native_library():
     """loop/jsbsim_plant.c, with the jsbsim module's two members (as `jsbsim_run` and
-    `jsbsim_get_double`). A PyDLL, so the GIL stays held: JSBSim may log through Python."""
-    from fastrot.fmu import build_loop_library
+    `jsbsim_get_double`)."""
+    from fastrot.fmu import loop_library
 
-    library = ctypes.PyDLL(str(build_loop_library()))
+    library = loop_library()
     library.fastrot_jsbsim_plant_size.restype = ctypes.c_size_t
     if library.fastrot_jsbsim_plant_size() != ctypes.sizeof(_JSBSimPlant):
         raise RuntimeError("fastrot.glider._JSBSimPlant no longer matches loop/jsbsim_plant.c's JSBSimPlant")

@@ -237,7 +237,7 @@ class _SensorState(ctypes.Structure):
 
 
 # fastrot_sensor_sample's results (sensor_model.c)
-_NEED_IMU_NOISE, _NEED_MAG_NOISE, _NEED_GPS_NOISE, _DELIVERED = 1, 2, 4, 8 | 16
+_NEED_IMU_NOISE, _NEED_MAG_NOISE, _NEED_GPS_NOISE = 1, 2, 4
 _ERROR_TIME_ORDER, _ERROR_HISTORY_SHORT = -1, -2
 _DOUBLE_POINTER = ctypes.POINTER(ctypes.c_double)
 
@@ -278,23 +278,31 @@ class _NoiseStream:
 
 
 class SensorSample:
-    """One IMU step's readings; `values` is what the estimator FMU takes, in its input order."""
+    """One IMU step's readings; `values` is what the estimator FMU takes, in its input order, and
+    `mag_count` / `gps_count` count the magnetometer samples and GPS fixes delivered so far."""
 
-    __slots__ = ("values", "gyro", "accel", "mag", "gps_velocity", "mag_count", "gps_count")
+    __slots__ = ("values", "gyro", "accel", "mag", "gps_velocity", "_state")
 
-    def __init__(self) -> None:
+    def __init__(self, state: _SensorState) -> None:
         # gyro(3) rad/s, accel(3) m/s², mag(3) µT, airspeed m/s, GPS velocity(3) m/s NED
         self.values = np.zeros(13)
         self.gyro = self.values[0:3]
         self.accel = self.values[3:6]
         self.mag = self.values[6:9]
         self.gps_velocity = self.values[10:13]
-        self.mag_count = 0
-        self.gps_count = 0
+        self._state = state
 
     @property
     def airspeed(self) -> float:
         return float(self.values[9])
+
+    @property
+    def mag_count(self) -> int:
+        return self._state.magCount
+
+    @property
+    def gps_count(self) -> int:
+        return self._state.gpsCount
 
 
 # Where the sampled quantities sit in Truth.values.
@@ -403,7 +411,7 @@ class SensorModel:
         self._attitude_at = library.fastrot_sensor_attitude_at
         self._velocity_at = library.fastrot_sensor_velocity_at
         self._state_pointer = ctypes.addressof(state)
-        self._sample = SensorSample()
+        self._sample = SensorSample(state)
         self._sample_pointer = self._sample.values.ctypes.data
         self._truth_values = None
         self._truth_pointer = None
@@ -416,10 +424,21 @@ class SensorModel:
         time = float(truth.time)
         result = self._sample_c(self._state_pointer, self._truth_pointer, time, self._sample_pointer)
         if result:
-            self._after_sample(result, time)
+            self.settle(result, time)
         return self._sample
 
-    def _after_sample(self, result: int, time: float) -> None:
+    @property
+    def sample_arguments(self) -> tuple[int, int, int, int, int]:
+        """For a caller that samples from C (fastrot.cosim): the addresses of fastrot_sensor_sample,
+        of the model's state and sample buffer, and of its magnetometer and GPS delivery counters.
+        A nonzero result of a sample is handed to `settle`."""
+        state = self._state
+        return (ctypes.cast(self._sample_c, ctypes.c_void_p).value, self._state_pointer, self._sample_pointer,
+                self._state_pointer + _SensorState.magCount.offset, self._state_pointer + _SensorState.gpsCount.offset)
+
+    def settle(self, result: int, time: float) -> None:
+        """After a sample at `time` that returned `result` (nonzero): raise its error, or refill
+        the noise streams it used up."""
         state = self._state
         if result == _ERROR_TIME_ORDER:
             raise ValueError(f"sensors: sample times must increase, got {time} after {state.lastTime}")
@@ -431,8 +450,6 @@ class SensorModel:
         for bit, stream in self._noise.items():
             if result & bit:
                 stream.refill()
-        if result & _DELIVERED:
-            self._sample.mag_count, self._sample.gps_count = state.magCount, state.gpsCount
 
     def attitude_at(self, time: float) -> np.ndarray:
         """The truth attitude at `time`, interpolated (at constant body rate) between the

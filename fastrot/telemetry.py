@@ -745,6 +745,17 @@ class Telemetry:
         earliest_s = min((link.schedule.earliest_s() for link in self._links), default=math.inf)
         self._next_due_s = earliest_s - _TIME_TOLERANCE_S
 
+    def update_rows(self, first_row: int, end_row: int, step_s: float, phase_name: str) -> None:
+        """`update` for the rows first_row .. end_row - 1, at row * step_s, all flown in `phase_name`.
+        Where every sink is a log process's, noting the first and the last row tells it the same."""
+        if self._links or self._log_writer is None:
+            for row in range(first_row, end_row):
+                self.update(row * step_s, row, phase_name)
+            return
+        self.update(first_row * step_s, first_row, phase_name)
+        if end_row - 1 > first_row:
+            self.update((end_row - 1) * step_s, end_row - 1, phase_name)
+
     def close(self) -> None:
         """Send what is noted, report the vehicle disarmed, then close every sink. Safe to call twice."""
         if self._closed:

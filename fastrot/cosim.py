@@ -323,6 +323,7 @@ def simulate(
     """
     from fastrot.controller import Controller
     from fastrot.estimator import BackgroundBank, Estimator, EstimatorBank, EstimatorError
+    from fastrot.fmu import build as build_fmu
     from fastrot.sensors import SensorModel
 
     fly_on = fly_on or scenario.fly_on
@@ -341,8 +342,11 @@ def simulate(
     truth = plant.truth
     sensors = build("sensors", lambda: SensorModel(scenario.sensors, seed=scenario.seed, imu_rate_hz=scenario.imu_rate_hz))
     controller = build("controller", lambda: Controller(scenario.controller))
+    # one look-up of the (cached) FMU for all the instances: each costs a hash of the sources
+    fmu_path = scenario.estimator_fmu or build_fmu(2)
+
     def estimator_named(name: str, parameters: dict) -> Estimator:
-        return Estimator(parameters=parameters, fmu_path=scenario.estimator_fmu, instance_name=name)
+        return Estimator(parameters=parameters, fmu_path=fmu_path, instance_name=name)
 
     estimator = build("estimator", lambda: estimator_named("estimate", scenario.estimator))
     shadow_names = list(scenario.shadows) if with_shadows else []

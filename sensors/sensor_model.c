@@ -69,12 +69,10 @@ typedef struct {
 } SensorModel;
 
 /* fastrot_sensor_sample's results: 0, or these bits for noise blocks used up (refill before the
- * next sample) and for deliveries, or a negative error. */
+ * next sample), or a negative error. */
 #define NEED_IMU_NOISE 1
 #define NEED_MAG_NOISE 2
 #define NEED_GPS_NOISE 4
-#define MAG_DELIVERED 8
-#define GPS_DELIVERED 16
 #define ERROR_TIME_ORDER (-1)     /* the sample time does not increase */
 #define ERROR_HISTORY_SHORT (-2)  /* a latency reaches back beyond the remembered steps */
 
@@ -259,7 +257,6 @@ EXPORT int fastrot_sensor_sample(SensorModel *model, const double *truth, double
         const double bz = R[2] * m[0] + R[5] * m[1] + R[8] * m[2];
         measure(&model->mag, bx, by, bz, next_noise(&model->magNoise, 3, NEED_MAG_NOISE, &need), out + OUT_MAG);
         ++model->magCount;
-        need |= MAG_DELIVERED;
     }
     if (model->hasGps && schedule_due(&model->gpsSchedule, time)) {
         double velocity[3];
@@ -267,7 +264,6 @@ EXPORT int fastrot_sensor_sample(SensorModel *model, const double *truth, double
         const double *noise = next_noise(&model->gpsNoise, 3, NEED_GPS_NOISE, &need);
         for (int i = 0; i < 3; ++i) out[OUT_GPS + i] = velocity[i] + noise[i];
         ++model->gpsCount;
-        need |= GPS_DELIVERED;
     }
 
     const double speed = truth[model->truthAirspeed] + n[12];

@@ -326,6 +326,74 @@ def test_same_scenario_and_seed_give_bit_identical_runs(tmp_path, text):
     assert not np.array_equal(first.series["sensor_gyro"], reseeded.series["sensor_gyro"])
 
 
+GLIDE_AND_ROLL = """
+[scenario]
+name = "glide_and_roll"
+plant = "glider"
+seed = 7
+imu_rate_hz = 200
+physics_rate_hz = 400
+controller_rate_hz = 40
+
+[glider]
+initial = { altitude_m = 300.0, airspeed_mps = 14.0 }
+
+[shadows]
+no_gyro_calibration = { gyroCalibration = false }
+
+[[phases]]
+name = "glide"
+duration_s = 4.0
+
+[[phases]]
+name = "roll"
+duration_s = 4.0
+mode = "manual"
+stick = [0.8, 0.0, 0.0]
+fast_rotation = true
+
+[[phases]]
+name = "recover"
+duration_s = 5.0
+mode = "recover"
+"""
+
+
+@pytest.mark.parametrize("text", [GLIDE_AND_ROLL, GLIDER], ids=["glide_and_roll", "into_the_ground"])
+def test_the_c_steps_fly_the_glider_as_python_steps_do(tmp_path, monkeypatch, text):
+    """Between ticks the loop steps a native glider from C (loop/cosim_loop.c) and a Python-advanced
+    plant a step at a time: the same run either way, to the bit, through the sensors' noise-block
+    refills (every 2048 steps) and a ground impact."""
+    from fastrot import glider
+
+    scenario = load_scenario(scenario_file(tmp_path, text))
+    native = cosim.simulate(scenario)
+    monkeypatch.setattr(glider, "_native_layout_refusal", lambda fdm: "stepped in Python for the test")
+    assert cosim.build_plant(scenario).native is None
+    stepped = cosim.simulate(scenario)
+    assert (native.status, native.reason, native.steps) == (stepped.status, stepped.reason, stepped.steps)
+    assert native.steps > 2048 or native.status == "ground_impact"
+    for key in native.series:
+        assert np.array_equal(native.series[key], stepped.series[key]), key
+
+
+@pytest.mark.parametrize("text", [TURNTABLE, GLIDER], ids=["turntable", "glider"])
+def test_a_refused_step_of_the_flown_estimator_ends_the_run_there(tmp_path, monkeypatch, text):
+    """The flown estimator steps from C too; a step it refuses ends the run with a reason naming it
+    (here every step is refused: h < 0)."""
+    original = cosim._Steps.__init__
+
+    def negative_step(self, *arguments, **keywords):
+        original(self, *arguments, **keywords)
+        self._loop.h = -self._loop.h
+
+    monkeypatch.setattr(cosim._Steps, "__init__", negative_step)
+    result = cosim.simulate(load_scenario(scenario_file(tmp_path, text)), with_shadows=False)
+    assert result.status == "error"
+    assert "EstimatorError" in result.reason and "'estimate'" in result.reason and "t = 0.000 s" in result.reason
+    assert result.steps == 0
+
+
 def test_a_scenario_can_fly_an_fmu_of_its_own(tmp_path):
     """`estimator_fmu`: any FMI 2 FMU with DcmEstimator's interface, found next to the scenario."""
     assert main(["fmu", "build", "--output", str(tmp_path / "Mine.fmu")]) == 0

@@ -50,10 +50,11 @@ from fastrot.scenario import Phase, Scenario, ScenarioError
 SENSOR_LAYOUT = (("gyro", 0, (3,)), ("accel", 3, (3,)), ("mag", 6, (3,)), ("airspeed", 9, ()),
                  ("gps_velocity", 10, (3,)))
 CONTROL_LAYOUT = (("aileron", 0, ()), ("elevator", 1, ()), ("rudder", 2, ()))
-# The shadows' thread is handed recorded rows this many at a time (0.5 s at 200 Hz): each wake-up
-# costs the loop about 25 us (measured in the flagship: the woken thread takes the loop's core for
-# a moment), so 20 rows at a time cost 0.02 s of the flagship's 0.5 s. Telemetry waits for the
-# rows it reads (every 5 s of a tlog; every 0.25 s of a live stream, which is paced anyway).
+# The shadows' thread is handed recorded rows at least this many at a time (0.5 s at 200 Hz, at the
+# first controller tick that reaches them): each wake-up costs the loop about 25 us (the woken
+# thread takes the loop's core for a moment); in the flagship 152 of them cost 3 ms, and 400 or
+# 1000 rows at a time made no difference within noise. Telemetry waits for the rows it reads (every
+# 5 s of a tlog; every 0.25 s of a live stream, which is paced anyway).
 SHADOW_PUBLISH_ROWS = 100
 
 

@@ -132,8 +132,7 @@ class _Steps:
     `sampled` is the last step sampled, `recorded` the rows recorded; a plant that stops is
     returned as its status, a sensor's or the estimator's error raised (`step` then says where)."""
 
-    def __init__(self, plant: Plant, sensors, bank, recorder: "Recorder", copies: list, imu_dt: float,
-                 sampled: int) -> None:
+    def __init__(self, plant: Plant, sensors, bank, recorder: "Recorder", imu_dt: float, sampled: int) -> None:
         self._sample_step, self._record_step, self._fly = _loop_functions()
         loop = self._loop = _CosimLoop()
         self._plant, self._sensors, self._bank = plant, sensors, bank
@@ -148,7 +147,10 @@ class _Steps:
         loop.timeColumn, loop.phaseColumn, loop.magColumn, loop.gpsColumn = (
             column.ctypes.data for column in (recorder.time, recorder.phase_index, recorder.mag_count,
                                               recorder.gps_count))
-        self._copies = copies  # kept alive with the pointers to them
+        copies = recorder.copies
+        if len(copies) > len(loop.copySources):
+            raise ValueError(f"the loop copies at most {len(loop.copySources)} recorder channels, got {len(copies)}")
+        self._copies = list(copies)  # kept alive with the pointers to them
         loop.copyCount = len(copies)
         for index, (source, table) in enumerate(copies):
             loop.copySources[index], loop.copyTables[index] = source.ctypes.data, table.ctypes.data
@@ -405,7 +407,7 @@ def simulate(
                             wait_for_rows=shadow_bank.wait if shadow_bank is not None else None)
         if shadow_bank is not None:  # the flown estimator reads the sensor model's buffer, the shadows its records
             shadow_bank.start(samples, recorder.mag_count, recorder.gps_count, imu_dt)
-        steps = _Steps(plant, sensors, bank, recorder, recorder.copies, imu_dt, sampled=0)
+        steps = _Steps(plant, sensors, bank, recorder, imu_dt, sampled=0)
         published = told = 0
         k = 0
         while plant_status is PlantStatus.RUNNING:

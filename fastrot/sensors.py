@@ -432,7 +432,6 @@ class SensorModel:
         """For a caller that samples from C (fastrot.cosim): the addresses of fastrot_sensor_sample,
         of the model's state and sample buffer, and of its magnetometer and GPS delivery counters.
         A nonzero result of a sample is handed to `settle`."""
-        state = self._state
         return (ctypes.cast(self._sample_c, ctypes.c_void_p).value, self._state_pointer, self._sample_pointer,
                 self._state_pointer + _SensorState.magCount.offset, self._state_pointer + _SensorState.gpsCount.offset)
 

@@ -195,6 +195,9 @@ class _Steps:
             return None
         while True:
             stop = self._fly(self._pointer, k, to)
+            if not stop:  # every step done: `to` sampled
+                self.step = to
+                return None
             self.step = self._loop.recordedRows if stop == _STOP_BANK else self._loop.sampledStep + 1
             status = self._settle(stop)
             if status is not None or self.sampled == to:
@@ -429,7 +432,7 @@ def simulate(
                 controls[:] = commands
                 if recoveries and recoveries[-1][1] is None and controller.recovered_time is not None:
                     recoveries[-1][1] = controller.recovered_time
-                plant.set_controls(controls[0], controls[1], controls[2])
+                plant.set_controls(*commands)
                 steps.set_phase(clock.index)
             # record k, then sample up to the next tick (or the last step, recorded next time round)
             stopped = steps.fly(k, min(k - k % controller_every + controller_every, max_steps - 1))

@@ -2,6 +2,8 @@
 run which ends early (ground impact, an exception, Ctrl-C) still leaves its data and says why."""
 
 import json
+import os
+import re
 import shutil
 import subprocess
 import sys
@@ -407,3 +409,33 @@ def test_a_scenario_can_fly_an_fmu_of_its_own(tmp_path):
     with pytest.raises(ScenarioError, match="estimator_fmu"):
         load_scenario(scenario_file(tmp_path, TURNTABLE.replace('plant = "turntable"',
                                                                 'plant = "turntable"\nestimator_fmu = "None.fmu"'), "x.toml"))
+
+
+MEMCHECK_SCRIPT = """
+from fastrot.cosim import simulate
+from fastrot.scenario import load_scenario
+result = simulate(load_scenario({path!r}))
+print(result.status, result.steps)
+"""
+# the C the loop runs (loop/, sensors/, fmu_src/fmi2_bank.c, the estimator FMU), as memcheck names it
+OUR_CODE = re.compile(r"libfastrot_|DcmEstimator|cosim_loop\.c|jsbsim_plant\.c|sensor_model\.c|fmi2_bank\.c|dcm_estimator\.c|model\.c")
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(shutil.which("valgrind") is None, reason="valgrind is not installed")
+def test_the_loop_s_c_steps_are_clean_under_memcheck(tmp_path):
+    """Memcheck watches a glider flight (2335 steps into the ground: noise refills, GPS fixes, a shadow
+    on its thread) through the loop's C steps (about 20 s). CPython and lxml have reports of their
+    own under memcheck; none may name our code."""
+    path = scenario_file(tmp_path, GLIDE_AND_ROLL.replace('initial = { altitude_m = 300.0, airspeed_mps = 14.0 }',
+                                                          'initial = { altitude_m = 300.0, airspeed_mps = 14.0 }\n'
+                                                          '[sensors]\ngps_rate_hz = 4.0'))
+    script = tmp_path / "memcheck_loop.py"
+    script.write_text(MEMCHECK_SCRIPT.format(path=str(path)))
+    completed = subprocess.run(["valgrind", "--tool=memcheck", "-q", sys.executable, str(script)], capture_output=True,
+                               text=True, timeout=900, env={**os.environ, "PYTHONMALLOC": "malloc"})
+    assert completed.returncode == 0, completed.stderr[-4000:]
+    assert completed.stdout.split()[0] in ("completed", "ground_impact") and int(completed.stdout.split()[1]) > 2048
+    reports = re.split(r"==\d+== \n", completed.stderr)
+    ours = [report for report in reports if OUR_CODE.search(report)]
+    assert not ours, "\n".join(ours)[-4000:]

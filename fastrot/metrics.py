@@ -6,6 +6,8 @@ co-simulation loop only records and this module measures. Conventions: shared/CO
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
@@ -135,12 +137,24 @@ def _time_to_stay_within(time: np.ndarray, error_pct: np.ndarray, bound: float, 
     return max(0.0, float(time[last + 1]) - since)
 
 
+# The body rate above which a phase counts as exciting the gyro gains: the estimator's default
+# gyroCalibrationMinRate, above which Eq. 7 calibrates.
+EXCITATION_RATE_DPS = 50.0
+
+
 def gyro_gain_metrics(gains: np.ndarray, true_scale: np.ndarray, series: dict, since: float) -> dict:
     """Calibration per axis: truth 1/(1+s), final gain, error in percent, times to 0.5 % and 0.1 %
-    (from `since`), and the gain at the end of each phase."""
+    (from `since`), and the gain at the end of each phase. A phase that turns faster than
+    EXCITATION_RATE_DPS also gets the combination of gain errors its rotation measures: a rotation
+    about the body axis n sees the errors weighted by a = n o n (its `excited_weights`, the mean over
+    the phase's rows above that rate, summing to 1), and `excited_error_pct` is a . error (a spin
+    about an axis 43 deg from body z measures one combination of the roll and the yaw gain)."""
     true_scale = np.asarray(true_scale, dtype=float)
     time = series["time"]
     error_pct = 100.0 * (gains * (1.0 + true_scale) - 1.0)
+    rate = series["truth_body_rate"]
+    speed = np.linalg.norm(rate, axis=1)
+    excited = speed > math.radians(EXCITATION_RATE_DPS)
 
     def at(row: int) -> dict:
         return {
@@ -151,8 +165,15 @@ def gyro_gain_metrics(gains: np.ndarray, true_scale: np.ndarray, series: dict, s
 
     by_phase = {}
     for index in np.unique(series["phase_index"]):
-        last_row = int(np.nonzero(series["phase_index"] == index)[0][-1])
-        by_phase[str(series["phase_names"][index])] = at(last_row)
+        rows = series["phase_index"] == index
+        last_row = int(np.nonzero(rows)[0][-1])
+        phase = by_phase[str(series["phase_names"][index])] = at(last_row)
+        rotating = rows & excited
+        if rotating.any():
+            weights = np.mean((rate[rotating] / speed[rotating, None]) ** 2, axis=0)
+            combination = float(weights @ error_pct[last_row])
+            phase.update(excited_weights=[float(v) for v in weights], excited_error_pct=combination,
+                         abs_excited_error_pct=abs(combination))
     return {
         "truth": [float(v) for v in 1.0 / (1.0 + true_scale)],
         **at(-1),

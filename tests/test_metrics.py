@@ -58,8 +58,12 @@ def test_gyro_gain_times_to_stay_within_bounds():
     truth = 1 / (1 + scale)
     # error decays from 2 % by 10 %/s (relative): below 0.5 % after 14 s, below 0.1 % after 29 s
     error = 0.02 * 0.9**time
-    gains = truth * (1 + error)[:, None]
-    series = {"time": time, "phase_index": (time >= 50).astype(int), "phase_names": np.array(["early", "late"])}
+    gains = truth * (1 + error[:, None] * np.array([1.0, 0.5, -2.0]))  # axis 0 as above; the others differ
+    # still in the early phase, a spin at 200 deg/s about an axis turned 40 deg from body z towards x
+    axis = np.array([np.sin(np.radians(40.0)), 0.0, np.cos(np.radians(40.0))])
+    rate = np.where((time >= 50)[:, None], np.radians(200.0) * axis, 0.0)
+    series = {"time": time, "phase_index": (time >= 50).astype(int), "phase_names": np.array(["early", "late"]),
+              "truth_body_rate": rate}
     result = gyro_gain_metrics(gains, scale, series, since=0.0)
     assert result["truth"] == pytest.approx(list(truth))
     assert result["time_to_0_5pct_s"][0] == 14.0
@@ -67,6 +71,12 @@ def test_gyro_gain_times_to_stay_within_bounds():
     assert result["error_pct"][0] == pytest.approx(100 * error[-1], rel=1e-6)
     assert result["by_phase"]["early"]["error_pct"][0] == pytest.approx(100 * error[49], rel=1e-6)
     assert result["by_phase"]["late"]["abs_error_pct"] == result["abs_error_pct"]
+    # the combination the spin measures: the errors weighted by n o n
+    late = result["by_phase"]["late"]
+    assert late["excited_weights"] == pytest.approx(list(axis**2))
+    assert late["excited_error_pct"] == pytest.approx(float(axis**2 @ np.array(result["error_pct"])))
+    assert late["abs_excited_error_pct"] == abs(late["excited_error_pct"])
+    assert "excited_weights" not in result["by_phase"]["early"]  # no rotation above 50 deg/s
 
 
 def test_thresholds_pass_fail_and_missing():

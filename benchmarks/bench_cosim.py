@@ -12,7 +12,8 @@ each timed two ways, the same on both sides of a ratio:
 Cases:
   * co-simulation of the scenario as `fastrot run` flies it (estimator + shadows + a tlog written
     by a process of its own), with the tlog built in process instead, without telemetry, and
-    without shadows and telemetry;
+    without shadows and telemetry, the last also with the glider stepped from Python a step at a
+    time (JSBSim through its Python API): what the C steps of loop/ save;
   * bare JSBSim: the same glider from the same initial state, `fdm.run()` at the same physics rate
     with the surface commands the co-simulation recorded, set at the same controller ticks —
     the floor the co-simulation is measured against (issue 4: target <= 1.5x);
@@ -34,6 +35,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from fastrot import glider as glider_module
 from fastrot.cosim import build_plant, simulate
 from fastrot.runner import run_scenario, run_suite
 from fastrot.scenario import load_scenario
@@ -78,9 +80,14 @@ def fly_plant_only(scenario, series) -> tuple[float, float]:
     return end - start, end - flight_start
 
 
-def fly_cosim(scenario, shadows: bool, tlog: str | None, folder: Path):
+def fly_cosim(scenario, shadows: bool, tlog: str | None, folder: Path, glider_in_python: bool = False):
     """(the run, whole call, flight) with wall seconds up to a complete tlog (Telemetry.close
-    included): `tlog` None, "log process" (what `fastrot run` does) or "in process"."""
+    included): `tlog` None, "log process" (what `fastrot run` does) or "in process".
+    `glider_in_python`: JSBSim stepped through its Python API, so that the loop steps the glider a
+    step at a time from Python as it does a turntable (as the loop did before loop/)."""
+    original_refusal = glider_module._native_layout_refusal
+    if glider_in_python:
+        glider_module._native_layout_refusal = lambda fdm: "stepped in Python for the benchmark"
     start = time.perf_counter()
     telemetry = None
     if tlog is not None:
@@ -91,6 +98,7 @@ def fly_cosim(scenario, shadows: bool, tlog: str | None, folder: Path):
         close_start = time.perf_counter()
         if telemetry is not None:
             telemetry.close()
+        glider_module._native_layout_refusal = original_refusal
     end = time.perf_counter()
     return result, end - start, result.wall_time_s + (end - close_start)
 
@@ -110,6 +118,7 @@ def main() -> None:
         "co-simulation (shadows + tlog in process)": (True, "in process"),
         "co-simulation (shadows, no telemetry)": (True, None),
         "co-simulation (no shadows, no telemetry)": (False, None),
+        "  the same, the glider stepped from Python": (False, None, True),
     }
     plant_only, bare_name = "plant only (JSBSimGlider.advance)", "bare JSBSim, same commands"
     best = {name: [float("inf"), float("inf")] for name in [*cases, plant_only, bare_name]}  # call, flight
@@ -120,8 +129,8 @@ def main() -> None:
     sim_time = 0.0
     with tempfile.TemporaryDirectory() as folder:
         for _ in range(arguments.repeats):
-            for name, (shadows, tlog) in cases.items():
-                result, *times = fly_cosim(scenario, shadows, tlog, Path(folder))
+            for name, (shadows, tlog, *in_python) in cases.items():
+                result, *times = fly_cosim(scenario, shadows, tlog, Path(folder), *in_python)
                 keep(name, times)
                 sim_time = result.sim_time_s
                 if shadows and tlog is None:

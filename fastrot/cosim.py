@@ -99,7 +99,8 @@ class _CosimLoop(ctypes.Structure):
                  "bankStep", "bank")] + [
         ("count", ctypes.c_size_t)] + [(name, ctypes.c_void_p) for name in
         ("components", "times", "haveCounts", "lastCounts", "outputs", "records", "statuses")] + [
-        ("h", ctypes.c_double), ("counts", ctypes.c_int32 * 2)] + [(name, ctypes.c_void_p) for name in
+        ("h", ctypes.c_double), ("counts", ctypes.c_int32 * 2), ("rows", ctypes.c_int64)] + [
+        (name, ctypes.c_void_p) for name in
         ("timeColumn", "phaseColumn", "magColumn", "gpsColumn")] + [
         ("copyCount", ctypes.c_int64), ("copySources", ctypes.c_void_p * 4), ("copyTables", ctypes.c_void_p * 4),
         ("copyWidths", ctypes.c_int64 * 4)] + [(name, ctypes.c_int64) for name in
@@ -107,7 +108,7 @@ class _CosimLoop(ctypes.Structure):
 
 
 # loop/cosim_loop.c's reasons for stopping
-_STOP_PLANT, _STOP_SENSORS, _STOP_BANK = 1, 2, 3
+_STOP_PLANT, _STOP_SENSORS, _STOP_BANK, _STOP_ROWS = 1, 2, 3, 4
 
 
 def _loop_functions():
@@ -144,6 +145,7 @@ class _Steps:
         (loop.bankStep, loop.bank, loop.count, loop.components, loop.times, loop.haveCounts, loop.lastCounts,
          loop.outputs, loop.records, loop.statuses) = bank.step_arguments
         loop.h = self.imu_dt = imu_dt
+        loop.rows = recorder.rows
         loop.timeColumn, loop.phaseColumn, loop.magColumn, loop.gpsColumn = (
             column.ctypes.data for column in (recorder.time, recorder.phase_index, recorder.mag_count,
                                               recorder.gps_count))
@@ -198,7 +200,7 @@ class _Steps:
             if not stop:  # every step done: `to` sampled
                 self.step = to
                 return None
-            self.step = self._loop.recordedRows if stop == _STOP_BANK else self._loop.sampledStep + 1
+            self.step = self._loop.recordedRows if stop in (_STOP_BANK, _STOP_ROWS) else self._loop.sampledStep + 1
             status = self._settle(stop)
             if status is not None or self.sampled == to:
                 return status
@@ -214,6 +216,8 @@ class _Steps:
             from fastrot.estimator import EstimatorError
 
             raise EstimatorError(self._bank.failure_message(loop.bankResult, self.imu_dt))
+        elif stop == _STOP_ROWS:
+            raise IndexError(f"the loop: step {self.step} is beyond the recorder's {loop.rows} rows")
         return None
 
 

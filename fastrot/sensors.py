@@ -238,7 +238,7 @@ class _SensorState(ctypes.Structure):
 
 # fastrot_sensor_sample's results (sensor_model.c)
 _NEED_IMU_NOISE, _NEED_MAG_NOISE, _NEED_GPS_NOISE = 1, 2, 4
-_ERROR_TIME_ORDER, _ERROR_HISTORY_SHORT = -1, -2
+_ERROR_TIME_ORDER, _ERROR_HISTORY_SHORT, _ERROR_NO_NOISE = -1, -2, -3
 _DOUBLE_POINTER = ctypes.POINTER(ctypes.c_double)
 
 
@@ -446,6 +446,8 @@ class SensorModel:
                 f"sensors: the truth at t = {time} s minus the latency is older than the remembered history; "
                 f"call sample() once per IMU step at imu_rate_hz = {self.imu_rate_hz}"
             )
+        if result == _ERROR_NO_NOISE:
+            raise RuntimeError("sensors: a noise block was used up and not refilled (settle() was not called)")
         for bit, stream in self._noise.items():
             if result & bit:
                 stream.refill()

@@ -33,6 +33,7 @@ typedef int (*BankStepFunction)(const void *bank, size_t count, void *const comp
 #define STOP_SENSORS 2 /* sampleResult < 0: an error, the step was not sampled; > 0: sampled,
                           and a noise block is to be refilled before the next sample         */
 #define STOP_BANK 3    /* the flown estimator refused the step (bankResult): not recorded    */
+#define STOP_ROWS 4    /* the step is beyond the recorder's rows: nothing done               */
 
 /* fastrot.cosim._CosimLoop mirrors this struct (fastrot_loop_size checks the two agree). */
 typedef struct {
@@ -55,6 +56,7 @@ typedef struct {
     int *statuses;
     double h;           /* the IMU period: the estimator's step and the samples' spacing */
     int32_t counts[2];  /* this step's counters, as the bank hands them to the FMU */
+    int64_t rows;       /* the recorder's rows (and the bank's record tables'): steps 0 .. rows - 1 */
     double *timeColumn;
     int16_t *phaseColumn;
     int64_t *magColumn, *gpsColumn;
@@ -92,6 +94,7 @@ EXPORT int fastrot_loop_sample(CosimLoop *loop, int64_t k) {
 /* Step k's estimate and record: the flown estimator's estimate for t_k goes into its row k and it
  * consumes the sample of t_k; then row k of the recorder. */
 EXPORT int fastrot_loop_record(CosimLoop *loop, int64_t k) {
+    if (k < 0 || k >= loop->rows) return STOP_ROWS;
     loop->counts[0] = (int32_t)*loop->magCount;
     loop->counts[1] = (int32_t)*loop->gpsCount;
     const int failed = loop->bankStep(loop->bank, loop->count, loop->components, loop->times, loop->haveCounts,

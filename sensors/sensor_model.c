@@ -75,6 +75,7 @@ typedef struct {
 #define NEED_GPS_NOISE 4
 #define ERROR_TIME_ORDER (-1)     /* the sample time does not increase */
 #define ERROR_HISTORY_SHORT (-2)  /* a latency reaches back beyond the remembered steps */
+#define ERROR_NO_NOISE (-3)       /* a noise block was used up and not refilled */
 
 /* Sample outputs: gyro (3), accel (3), mag (3), airspeed, GPS velocity (3), the estimator FMU's
  * input order (fastrot.sensors.SensorSample). */
@@ -210,6 +211,10 @@ EXPORT int fastrot_sensor_velocity_at(const SensorModel *model, double time, dou
  * delivery between deliveries; magCount and gpsCount count the deliveries. */
 EXPORT int fastrot_sensor_sample(SensorModel *model, const double *truth, double time, double *out) {
     if (!(time > model->lastTime)) return ERROR_TIME_ORDER;
+    /* a sample may take a row of every block: none may be used up (the caller refills them) */
+    if (model->imuNoise.next >= model->imuNoise.count || model->magNoise.next >= model->magNoise.count ||
+        model->gpsNoise.next >= model->gpsNoise.count)
+        return ERROR_NO_NOISE;
     model->lastTime = time;
     int need = 0;
     const double *n = next_noise(&model->imuNoise, 13, NEED_IMU_NOISE, &need);

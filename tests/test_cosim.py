@@ -396,6 +396,15 @@ def test_a_refused_step_of_the_flown_estimator_ends_the_run_there(tmp_path, monk
     assert result.steps == 0
 
 
+@pytest.mark.parametrize("text", [TURNTABLE, GLIDER], ids=["turntable", "glider"])
+def test_the_c_steps_never_write_beyond_the_recorder(tmp_path, monkeypatch, text):
+    original = cosim.Recorder.__init__
+    monkeypatch.setattr(cosim.Recorder, "__init__", lambda self, rows: original(self, 60))  # fewer than the run's
+    result = cosim.simulate(load_scenario(scenario_file(tmp_path, text)), with_shadows=False)
+    assert result.status == "error" and "IndexError" in result.reason and "beyond the recorder's 60 rows" in result.reason
+    assert result.steps == 60
+
+
 def test_a_scenario_can_fly_an_fmu_of_its_own(tmp_path):
     """`estimator_fmu`: any FMI 2 FMU with DcmEstimator's interface, found next to the scenario."""
     assert main(["fmu", "build", "--output", str(tmp_path / "Mine.fmu")]) == 0

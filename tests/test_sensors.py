@@ -321,6 +321,13 @@ def test_attitude_and_velocity_between_steps_interpolate_at_constant_rate():
     np.testing.assert_array_equal(model.attitude_at(-1.0), rotation(0.3))  # before the first truth: held
 
 
+def test_a_noise_block_used_up_is_never_read_beyond():
+    model = SensorModel(None, seed=0, imu_rate_hz=100.0)
+    model._state.imuNoise.next = model._state.imuNoise.count  # as if a refill had been skipped
+    with pytest.raises(RuntimeError, match="noise block was used up"):
+        model.sample(Truth())
+
+
 def test_a_latency_beyond_the_remembered_history_is_refused():
     model = SensorModel(dict(ideal_config(), mag_latency_s=0.05), seed=0, imu_rate_hz=100.0)
     truth = Truth()

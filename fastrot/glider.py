@@ -110,12 +110,12 @@ class JSBSimGlider(Plant):
     `native`: step JSBSim and read the truth from C (loop/jsbsim_plant.c), through the jsbsim
     module's exported C++ members FGFDMExec::Run() and SGPropertyNode::getDoubleValue(), on the
     C++ objects its Python objects hold. Their places are this wheel's (Cython's object layout,
-    checked on jsbsim 1.3.3): the FGFDMExec's pointer, held twice (as FGJSBBase and as FGFDMExec), and each
-    property node's, the same in two Python objects of one node and different for each property;
-    the truth read from C must then be the one read through the Python API, to the bit. None (default): natively where all that
-    holds, else in Python (`native` is then None); True: natively or a RuntimeError; False: in
-    Python. After construction `native` is the C plant in use, or None. The co-simulation loop
-    steps a native plant itself (fastrot.cosim).
+    checked on jsbsim 1.3.3), and are checked: the FGFDMExec's pointer is held twice (as FGJSBBase
+    and as FGFDMExec), each property node's is the same in two Python objects of one node and
+    different for each property, and the truth read from C must be the one read through the
+    Python API, to the bit. None (default): natively where all that holds, else in Python; True:
+    natively or a RuntimeError; False: in Python. After construction `native` is the C plant in
+    use, or None. The co-simulation loop steps a native plant itself (fastrot.cosim).
     """
 
     def __init__(self, initial: dict | None = None, physics_rate_hz: float = 400.0,
@@ -223,22 +223,12 @@ class JSBSimGlider(Plant):
         """The C plant (a _JSBSimPlant) on this glider's JSBSim, or None with the reason in
         `_native_refusal`."""
         refusal = _native_layout_refusal(self.fdm)
-        library = _native_library() if refusal is None else None
         if refusal is None:
-            manager = self.fdm.get_property_manager()
-            nodes = []
-            for name in _READ_PROPERTIES:
-                first, second = manager.get_node(name, False), manager.get_node(name, False)
-                pointer = _held_pointer(first, _NODE_BASICSIZE, _NODE_POINTER_OFFSET)
-                if pointer is None or pointer != _held_pointer(second, _NODE_BASICSIZE, _NODE_POINTER_OFFSET):
-                    refusal = f"no property node pointer where expected in {type(first).__name__}"
-                    break
-                nodes.append(pointer)
-            if refusal is None and len(set(nodes)) != len(nodes):  # one pointer per property, or not a node's
-                refusal = "property nodes of different names share a pointer"
+            nodes, refusal = _node_pointers(self.fdm.get_property_manager())
         if refusal is not None:
             self._native_refusal = refusal
             return None
+        library = _native_library()
         plant = _JSBSimPlant()
         plant.run, plant.getDouble = library.jsbsim_run, library.jsbsim_get_double
         plant.fdm = _held_pointer(self.fdm, _FDM_BASICSIZE, _FDM_POINTER_OFFSET)
@@ -389,6 +379,20 @@ def _native_layout_refusal(fdm) -> str | None:
     if not pointer or pointer != _held_pointer(fdm, _FDM_BASICSIZE, _FDM_BASE_OFFSET):
         return f"no FGFDMExec pointer where expected in {type(fdm).__name__}"
     return None
+
+
+def _node_pointers(manager) -> tuple[list[int] | None, str | None]:
+    """The SGPropertyNode addresses of _READ_PROPERTIES, or None and why they cannot be had."""
+    nodes = []
+    for name in _READ_PROPERTIES:
+        first, second = manager.get_node(name, False), manager.get_node(name, False)
+        pointer = _held_pointer(first, _NODE_BASICSIZE, _NODE_POINTER_OFFSET)
+        if pointer is None or pointer != _held_pointer(second, _NODE_BASICSIZE, _NODE_POINTER_OFFSET):
+            return None, f"no property node pointer where expected in {type(first).__name__}"
+        nodes.append(pointer)
+    if len(set(nodes)) != len(nodes):  # one pointer per property, or it is not a node's
+        return None, "property nodes of different names share a pointer"
+    return nodes, None
 
 
 @functools.cache

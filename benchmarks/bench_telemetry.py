@@ -49,6 +49,7 @@ def recorded_columns(steps: int) -> dict[str, np.ndarray]:
         "sensor_mag": np.outer(ones, [21.0, 1.5, 43.0]), "sensor_mag_count": np.arange(steps) // 50,
         "sensor_airspeed": 45.0 * ones, "sensor_gps_velocity": np.outer(ones, [40.1, 4.9, 20.2]),
         "sensor_gps_count": np.arange(steps) // 50 + 1,
+        "sensor_gps_position": np.stack((math.radians(47.4) * ones, math.radians(8.5) * ones, 801.0 - 20.0 * time_s), axis=-1),
         "control_aileron": ones, "control_elevator": 0.1 * ones, "control_rudder": 0.0 * ones,
     }  # fmt: skip
     for prefix, offset in (("est_", 0.0), *((f"shadow__{name}__", 0.1 * (i + 1)) for i, name in enumerate(SHADOWS))):

@@ -50,6 +50,7 @@ from fastrot.scenario import Phase, Scenario, ScenarioError
 SENSOR_LAYOUT = (("gyro", 0, (3,)), ("accel", 3, (3,)), ("mag", 6, (3,)), ("airspeed", 9, ()),
                  ("gps_velocity", 10, (3,)))
 CONTROL_LAYOUT = (("aileron", 0, ()), ("elevator", 1, ()), ("rudder", 2, ()))
+GPS_POSITION_LAYOUT = (("gps_position", 0, (3,)),)  # the receiver's latitude, longitude (rad), altitude (m)
 # The shadows' thread is handed recorded rows at least this many at a time (0.5 s at 200 Hz, at the
 # first controller tick that reaches them): each wake-up costs the loop about 25 us (the woken
 # thread takes the loop's core for a moment); in the flagship 152 of them cost 3 ms, and 400 or
@@ -401,6 +402,7 @@ def simulate(
         truth.time = 0.0
         sample = sensors.sample(truth)
         samples = recorder.add("sensor_", SENSOR_LAYOUT, sample.values)
+        recorder.add("sensor_", GPS_POSITION_LAYOUT, sample.gps_position)
         # the banks write each estimator's outputs for t_k into row k, from C, before it steps
         def tables(prefixes, instances):
             return [recorder.table(prefix, instance.output_layout, instance.outputs.size)

@@ -11,6 +11,7 @@ Measurement models (body = the board's FRD axes, conventions in shared/CONVENTIO
     mag    = q(sat(S Rᵀ(t − latency) m_ned + h + n_m))        delivered at mag_rate_hz, held between
     airspeed = V + n_V, or 0 below airspeed_threshold_mps
     gps    = v_ned(t − gps_latency) + n_v                     delivered at gps_rate_hz (0: no GPS), held
+    gps position = p(t − gps_latency) + e,  e_k = φ e_(k-1) + √(1 − φ²) σ w_k   at each fix, held
 
 M = I + diag(scale) + cross-axis terms; b the chip's offset at power up; o the offset the power-up
 calibration subtracts; w a bias random walk since power up; n white noise of the configured
@@ -33,7 +34,11 @@ tilt "level" while the gyros see the true rotation: the seed's misalignment, the
 t − latency, with the attitude interpolated (on the rotation group) between the truth attitudes of
 the steps either side. The first delivery is at the first sample; times before the first truth
 take its attitude. `mag_count` counts deliveries. The GPS velocity is delayed the same way
-(interpolated linearly), and `gps_count` counts its fixes (0 without a GPS).
+(interpolated linearly), and `gps_count` counts its fixes (0 without a GPS). The position fix
+(latitude, longitude, altitude: not an estimator input, reported in the telemetry) is the truth's,
+equally delayed, plus an error in NED metres that wanders as a first-order Gauss-Markov process
+(φ = exp(−fix period / gps_position_error_time_s), stationary from the first fix), turned into
+angles on a sphere of the mean earth radius.
 
 Default error figures (keys left out) come from the parts on MatrixPilot's boards:
 - InvenSense MPU-6000/MPU-6050 Product Specification PS-MPU-6000A-00 rev. 3.4 (2013), tables 6.1
@@ -45,7 +50,9 @@ Default error figures (keys left out) come from the parts on MatrixPilot's board
   output clipped at 2047 counts (≈188 µT), noise floor 2 mG = 0.2 µT.
 - MatrixPilot reads the magnetometer at 4 Hz with 0.085 s latency (the seed).
 - u-blox NEO-M8 data sheet (UBX-15031086): velocity accuracy 0.05 m/s (horizontal); the vertical
-  0.1 m/s and the 0.1 s latency are estimates. No GPS unless gps_rate_hz is set (MatrixPilot's
+  0.1 m/s and the 0.1 s latency are estimates. Horizontal position accuracy 2.5 m CEP: σ = 2.5 /
+  1.1774 = 2.1 m per axis; the vertical 4.2 m (twice) and the 60 s correlation time are estimates
+  (satellite-geometry and atmospheric errors change over minutes). No GPS unless gps_rate_hz is set (MatrixPilot's
   u-blox runs at 4 Hz).
 Estimates, not datasheet figures (the datasheets give none): the bias random walks (a drift of
 ≈0.05 °/s and ≈2 mg over 10 minutes at constant temperature, small against the datasheet's
@@ -111,10 +118,13 @@ CONFIG_KEYS: dict[str, tuple] = {
     "gps_rate_hz": ((), 0.0, "GPS velocity fixes per second, Hz (0: no GPS)"),
     "gps_latency_s": ((), 0.1, "age of a delivered fix, s (estimate)"),
     "gps_velocity_noise_mps": ((3,), (0.05, 0.05, 0.1), "white noise per fix (standard deviation), NED, m/s"),
+    "gps_position_error_m": ((3,), (2.1, 2.1, 4.2), "position error (standard deviation), NED, m"),
+    "gps_position_error_time_s": ((), 60.0, "correlation time of the position error, s (estimate)"),
 }
 
 # Keys that must be strictly positive, and those that must not be negative.
-_POSITIVE = ("gyro_range_dps", "accel_range_mps2", "mag_range_ut", "mag_rate_hz", "mag_intensity_ut")
+_POSITIVE = ("gyro_range_dps", "accel_range_mps2", "mag_range_ut", "mag_rate_hz", "mag_intensity_ut",
+             "gps_position_error_time_s")
 _NON_NEGATIVE = (
     "gyro_bias_walk_dps_per_sqrt_s", "gyro_noise_density_dps_per_sqrt_hz", "gyro_lsb_dps",
     "accel_bias_walk_mps2_per_sqrt_s", "accel_noise_density_mps2_per_sqrt_hz", "accel_lsb_mps2",
@@ -133,7 +143,7 @@ def ideal_config() -> dict:
         "accel_scale_pct": zero3[:], "accel_cross_axis_pct": [row[:] for row in zero33], "accel_bias_mps2": zero3[:],
         "accel_bias_walk_mps2_per_sqrt_s": 0.0, "accel_noise_density_mps2_per_sqrt_hz": 0.0, "accel_lsb_mps2": 0.0,
         "mag_noise_ut": 0.0, "mag_lsb_ut": 0.0, "airspeed_noise_mps": 0.0, "airspeed_threshold_mps": 0.0,
-        "gps_velocity_noise_mps": zero3[:],
+        "gps_velocity_noise_mps": zero3[:], "gps_position_error_m": zero3[:],
     }
 
 
@@ -178,8 +188,9 @@ def resolve_config(config: dict | None, chip_generator: np.random.Generator) -> 
     for key in _NON_NEGATIVE:
         if resolved[key] < 0.0:
             raise ValueError(f"sensors.{key}: must be >= 0, got {resolved[key]}")
-    if min(resolved["gps_velocity_noise_mps"]) < 0.0:
-        raise ValueError(f"sensors.gps_velocity_noise_mps: must be >= 0, got {resolved['gps_velocity_noise_mps']}")
+    for key in ("gps_velocity_noise_mps", "gps_position_error_m"):
+        if min(resolved[key]) < 0.0:
+            raise ValueError(f"sensors.{key}: must be >= 0, got {resolved[key]}")
     for key in ("gyro_cross_axis_pct", "accel_cross_axis_pct"):
         if any(resolved[key][i][i] != 0.0 for i in range(3)):
             raise ValueError(f"sensors.{key}: the diagonal must be zero (per-axis scale goes in the *_scale_pct key)")
@@ -217,6 +228,12 @@ class _NoiseBlock(ctypes.Structure):
     _fields_ = [("rows", ctypes.POINTER(ctypes.c_double)), ("count", ctypes.c_int64), ("next", ctypes.c_int64)]
 
 
+# The truth the C model reads (sensor_model.c's truth* fields: where each sits in Truth.values).
+_TRUTH_FIELDS = {"Dcm": "dcm", "Rate": "body_rate", "AngularAccel": "body_angular_accel", "Force": "specific_force",
+                 "Airspeed": "airspeed", "Velocity": "velocity_ned", "Latitude": "latitude",
+                 "Longitude": "longitude", "Altitude": "altitude"}
+
+
 class _SensorState(ctypes.Structure):
     """sensor_model.c's SensorModel, field by field (checked against its size when loaded)."""
 
@@ -225,19 +242,21 @@ class _SensorState(ctypes.Structure):
         ("imuPosition", ctypes.c_double * 3), ("hasLeverArm", ctypes.c_int64),
         ("airspeedThreshold", ctypes.c_double), ("magLatency", ctypes.c_double),
         ("earthField", ctypes.c_double * 3), ("gpsLatency", ctypes.c_double), ("hasGps", ctypes.c_int64),
+        ("gpsPositionSigma", ctypes.c_double * 3), ("gpsPositionDecay", ctypes.c_double),
         ("magSchedule", _Schedule), ("gpsSchedule", _Schedule),
-        ("truthDcm", ctypes.c_int64), ("truthRate", ctypes.c_int64), ("truthAngularAccel", ctypes.c_int64),
-        ("truthForce", ctypes.c_int64), ("truthAirspeed", ctypes.c_int64), ("truthVelocity", ctypes.c_int64),
+        *((f"truth{name}", ctypes.c_int64) for name in _TRUTH_FIELDS),
         ("imuNoise", _NoiseBlock), ("magNoise", _NoiseBlock), ("gpsNoise", _NoiseBlock),
+        ("gpsPositionNoise", _NoiseBlock),
         ("historyTime", ctypes.POINTER(ctypes.c_double)), ("historyDcm", ctypes.POINTER(ctypes.c_double)),
-        ("historyVelocity", ctypes.POINTER(ctypes.c_double)),
+        ("historyVelocity", ctypes.POINTER(ctypes.c_double)), ("historyPosition", ctypes.POINTER(ctypes.c_double)),
         ("historySize", ctypes.c_int64), ("historyHead", ctypes.c_int64), ("historyCount", ctypes.c_int64),
         ("lastTime", ctypes.c_double), ("magCount", ctypes.c_int64), ("gpsCount", ctypes.c_int64),
+        ("gpsPositionError", ctypes.c_double * 3), ("gpsPosition", ctypes.c_double * 3),
     ]
 
 
 # fastrot_sensor_sample's results (sensor_model.c)
-_NEED_IMU_NOISE, _NEED_MAG_NOISE, _NEED_GPS_NOISE = 1, 2, 4
+_NEED_IMU_NOISE, _NEED_MAG_NOISE, _NEED_GPS_NOISE, _NEED_GPS_POSITION_NOISE = 1, 2, 4, 8
 _ERROR_TIME_ORDER, _ERROR_HISTORY_SHORT, _ERROR_NO_NOISE = -1, -2, -3
 _DOUBLE_POINTER = ctypes.POINTER(ctypes.c_double)
 
@@ -279,9 +298,10 @@ class _NoiseStream:
 
 class SensorSample:
     """One IMU step's readings; `values` is what the estimator FMU takes, in its input order, and
-    `mag_count` / `gps_count` count the magnetometer samples and GPS fixes delivered so far."""
+    `mag_count` / `gps_count` count the magnetometer samples and GPS fixes delivered so far;
+    `gps_position` is the latest fix's position (latitude, longitude in rad, altitude in m)."""
 
-    __slots__ = ("values", "gyro", "accel", "mag", "gps_velocity", "_state")
+    __slots__ = ("values", "gyro", "accel", "mag", "gps_velocity", "gps_position", "_state")
 
     def __init__(self, state: _SensorState) -> None:
         # gyro(3) rad/s, accel(3) m/s², mag(3) µT, airspeed m/s, GPS velocity(3) m/s NED
@@ -290,6 +310,8 @@ class SensorSample:
         self.accel = self.values[3:6]
         self.mag = self.values[6:9]
         self.gps_velocity = self.values[10:13]
+        # the latest fix's latitude, longitude (rad) and altitude (m); not an estimator input
+        self.gps_position = np.ctypeslib.as_array(state.gpsPosition)
         self._state = state
 
     @property
@@ -329,8 +351,8 @@ class SensorModel:
         ):
             raise ValueError(f"sensors: imu_rate_hz must be a positive finite number, got {imu_rate_hz!r}")
         # (spawn(n)'s first children do not depend on n: adding a stream leaves the others alone)
-        chip, imu_noise, mag_noise, gps_noise = (
-            np.random.Generator(np.random.PCG64(s)) for s in np.random.SeedSequence(seed).spawn(4))
+        chip, imu_noise, mag_noise, gps_noise, gps_position_noise = (
+            np.random.Generator(np.random.PCG64(s)) for s in np.random.SeedSequence(seed).spawn(5))
         self.config = resolve_config(config, chip)
         c = self.config
         self.imu_rate_hz = float(imu_rate_hz)
@@ -376,6 +398,7 @@ class SensorModel:
             _NEED_IMU_NOISE: _NoiseStream(imu_noise, noise_scale, 2048, state.imuNoise),
             _NEED_MAG_NOISE: _NoiseStream(mag_noise, [c["mag_noise_ut"]] * 3, 256, state.magNoise),
             _NEED_GPS_NOISE: _NoiseStream(gps_noise, c["gps_velocity_noise_mps"], 256, state.gpsNoise),
+            _NEED_GPS_POSITION_NOISE: _NoiseStream(gps_position_noise, [1.0] * 3, 256, state.gpsPositionNoise),
         }
         state.airspeedThreshold = c["airspeed_threshold_mps"]
 
@@ -391,16 +414,16 @@ class SensorModel:
         self.gps_latency = state.gpsLatency = c["gps_latency_s"]
         state.hasGps = c["gps_rate_hz"] > 0.0
         state.gpsSchedule.period = 1.0 / c["gps_rate_hz"] if state.hasGps else 0.0
-        for field, name in (("truthDcm", "dcm"), ("truthRate", "body_rate"), ("truthAngularAccel", "body_angular_accel"),
-                            ("truthForce", "specific_force"), ("truthAirspeed", "airspeed"),
-                            ("truthVelocity", "velocity_ned")):
-            setattr(state, field, _TRUTH_INDEX[name])
+        state.gpsPositionSigma[:] = c["gps_position_error_m"]
+        state.gpsPositionDecay = math.exp(-state.gpsSchedule.period / c["gps_position_error_time_s"])
+        for field, name in _TRUTH_FIELDS.items():
+            setattr(state, f"truth{field}", _TRUTH_INDEX[name])
         # The truth's history for the latencies: twice the longer latency's worth of steps plus a
         # margin, so a caller stepping somewhat faster than imu_rate_hz is still covered.
         latency = max(self.mag_latency, self.gps_latency if state.hasGps else 0.0)
         size = int(math.ceil(2.0 * latency * self.imu_rate_hz)) + 4
-        self._history = (np.zeros(size), np.zeros((size, 9)), np.zeros((size, 3)))
-        state.historyTime, state.historyDcm, state.historyVelocity = (
+        self._history = (np.zeros(size), np.zeros((size, 9)), np.zeros((size, 3)), np.zeros((size, 3)))
+        state.historyTime, state.historyDcm, state.historyVelocity, state.historyPosition = (
             buffer.ctypes.data_as(_DOUBLE_POINTER) for buffer in self._history)
         state.historySize = size
         state.historyHead = -1

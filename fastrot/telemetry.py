@@ -38,8 +38,8 @@ What goes where:
   stand in for a navigation solution), heading from the estimate, measured airspeed, relative
   altitude above the start point.
 - GPS_RAW_INT: the simulated receiver's latest fix, as the estimator got it: its velocity gives
-  `vel` and `cog` (with the receiver's latency and noise), its position is the true one (the
-  receiver model has none); `fix_type` NO_GPS before the first fix and in runs without a GPS.
+  `vel` and `cog`, its position `lat`, `lon` and `alt` (each with the receiver's latency and
+  errors, fastrot.sensors); `fix_type` NO_GPS before the first fix and in runs without a GPS.
 - SYS_STATUS: gyro, accelerometer, magnetometer, airspeed, AHRS and stabilisation present and
   enabled, and the GPS once it has delivered a fix; gyro, accelerometer and AHRS healthy unless the
   estimator rejected a sample since the previous report, the magnetometer and the GPS healthy if a
@@ -252,7 +252,7 @@ def _message_class(name: str):
 
 #: the recorded columns telemetry reads (keys of docs/run-folder.md), besides each reported shadow's
 #: `shadow__<name>__<attribute>` for the attributes of _SHADOW_ATTRIBUTES
-SAMPLE_ATTRIBUTES = ("gyro", "accel", "mag", "mag_count", "airspeed", "gps_velocity", "gps_count")
+SAMPLE_ATTRIBUTES = ("gyro", "accel", "mag", "mag_count", "airspeed", "gps_velocity", "gps_position", "gps_count")
 ESTIMATE_ATTRIBUTES = (
     "q", "euler", "dcm", "gyro_gain", "gyro_drift", "spin_rate", "gain_boost",
     "error_roll_pitch", "error_yaw", "integrators_frozen", "calibrating", "rejected_samples",
@@ -445,7 +445,7 @@ def _vfr_hud(steps: _Steps, state) -> list:
 
 
 def _gps_raw_int(steps: _Steps, state) -> list:
-    velocity = steps["sensor_gps_velocity"]
+    velocity, position = steps["sensor_gps_velocity"], steps["sensor_gps_position"]
     ground_speed = _ground_speed(velocity)
     have_fix = steps["sensor_gps_count"] > 0
     # course over ground is undefined when standing still (the turntable): MAVLink's "unknown"
@@ -454,8 +454,8 @@ def _gps_raw_int(steps: _Steps, state) -> list:
     return [{
         "time_usec": steps.time_unix_us,
         "fix_type": np.where(have_fix, mavlink.GPS_FIX_TYPE_3D_FIX, mavlink.GPS_FIX_TYPE_NO_GPS),
-        "lat": _degrees_e7(steps["truth_latitude"]), "lon": _degrees_e7(steps["truth_longitude"]),
-        "alt": _int32(steps["truth_altitude"] * 1000.0), "eph": _UINT16_UNKNOWN, "epv": _UINT16_UNKNOWN,
+        "lat": _degrees_e7(position[:, 0]), "lon": _degrees_e7(position[:, 1]),
+        "alt": _int32(position[:, 2] * 1000.0), "eph": _UINT16_UNKNOWN, "epv": _UINT16_UNKNOWN,
         "vel": np.where(have_fix, _clamped_int(ground_speed * 100.0, 0, 65534), _UINT16_UNKNOWN),
         "cog": course, "satellites_visible": 255,
     }]  # fmt: skip

@@ -26,7 +26,6 @@ typedef int (*BankStepFunction)(const void *bank, size_t count, void *const comp
                                 const int32_t counts[2], double h, int statuses[]);
 
 #define MAX_COPIES 4      /* recorder channels copied per step: truth, controls, sensors */
-#define SENSOR_REFILL 7   /* fastrot_sensor_sample's noise-refill bits */
 
 /* Why a call stopped (0: it did all it was asked). */
 #define STOP_PLANT 1   /* the plant stopped (plantStatus): the step was not sampled           */
@@ -84,7 +83,7 @@ EXPORT int fastrot_loop_sample(CosimLoop *loop, int64_t k) {
     }
     const int result = loop->sample(loop->sensors, loop->truth, time, loop->sampleValues);
     if (result >= 0) loop->sampledStep = k;
-    if (result < 0 || (result & SENSOR_REFILL)) {
+    if (result != 0) { /* an error, or noise blocks to refill */
         loop->sampleResult = result;
         return STOP_SENSORS;
     }

@@ -53,19 +53,26 @@ typedef struct {
     double earthField[3]; /* NED, uT */
     double gpsLatency;
     int64_t hasGps;
+    double gpsPositionSigma[3]; /* m, NED: the position error's standard deviation */
+    double gpsPositionDecay;    /* its correlation from one fix to the next, exp(-period / time) */
     Schedule magSchedule, gpsSchedule;
     /* where the sampled quantities sit in fastrot.plant.Truth.values */
     int64_t truthDcm, truthRate, truthAngularAccel, truthForce, truthAirspeed, truthVelocity;
+    int64_t truthLatitude, truthLongitude, truthAltitude;
     /* noise: gyro noise (3), gyro walk (3), accel noise (3), accel walk (3), airspeed noise (1) per
-     * IMU step; mag noise (3) per magnetometer sample; GPS velocity noise (3) per fix */
-    NoiseBlock imuNoise, magNoise, gpsNoise;
+     * IMU step; mag noise (3) per magnetometer sample; GPS velocity noise (3) and standard normals
+     * for the position error (3) per fix */
+    NoiseBlock imuNoise, magNoise, gpsNoise, gpsPositionNoise;
     /* the truth's history, for the latencies: a ring of `historySize` steps */
     double *historyTime;
     double *historyDcm;      /* 9 per step */
     double *historyVelocity; /* 3 per step */
+    double *historyPosition; /* 3 per step: latitude, longitude (rad), altitude (m) */
     int64_t historySize, historyHead, historyCount;
     double lastTime;
     int64_t magCount, gpsCount;
+    double gpsPositionError[3]; /* m, NED, at the last fix */
+    double gpsPosition[3];      /* the last fix's latitude, longitude (rad) and altitude (m) */
 } SensorModel;
 
 /* fastrot_sensor_sample's results: 0, or these bits for noise blocks used up (refill before the
@@ -73,6 +80,7 @@ typedef struct {
 #define NEED_IMU_NOISE 1
 #define NEED_MAG_NOISE 2
 #define NEED_GPS_NOISE 4
+#define NEED_GPS_POSITION_NOISE 8
 #define ERROR_TIME_ORDER (-1)     /* the sample time does not increase */
 #define ERROR_HISTORY_SHORT (-2)  /* a latency reaches back beyond the remembered steps */
 #define ERROR_NO_NOISE (-3)       /* a noise block was used up and not refilled */
@@ -84,6 +92,10 @@ typedef struct {
 #define OUT_MAG 6
 #define OUT_AIRSPEED 9
 #define OUT_GPS 10
+
+/* The position error's metres become angles on a sphere of the mean earth radius: for errors of
+ * metres the ellipsoid's radii would change them by less than 1 %. */
+#define EARTH_RADIUS 6371008.8 /* m, IUGG mean radius */
 
 EXPORT size_t fastrot_sensor_model_size(void) { return sizeof(SensorModel); }
 
@@ -195,25 +207,46 @@ EXPORT int fastrot_sensor_attitude_at(const SensorModel *model, double time, dou
     return 1;
 }
 
-/* The truth velocity (NED) at `time`, interpolated linearly between the remembered steps.
- * Returns 0 if `time` is older than the history. */
-EXPORT int fastrot_sensor_velocity_at(const SensorModel *model, double time, double velocity[3]) {
+/* A 3-wide history table (velocity, position) at `time`, interpolated linearly between the
+ * remembered steps. Returns 0 if `time` is older than the history. */
+static int linear_at(const SensorModel *model, const double *table, double time, double value[3]) {
     int64_t older, newer;
     double fraction;
     if (!bracket(model, time, &older, &newer, &fraction)) return 0;
-    const double *a = model->historyVelocity + 3 * older, *b = model->historyVelocity + 3 * newer;
-    for (int i = 0; i < 3; ++i) velocity[i] = a[i] + fraction * (b[i] - a[i]);
+    const double *a = table + 3 * older, *b = table + 3 * newer;
+    for (int i = 0; i < 3; ++i) value[i] = a[i] + fraction * (b[i] - a[i]);
+    return 1;
+}
+
+/* The truth velocity (NED) at `time`. Returns 0 if `time` is older than the history. */
+EXPORT int fastrot_sensor_velocity_at(const SensorModel *model, double time, double velocity[3]) {
+    return linear_at(model, model->historyVelocity, time, velocity);
+}
+
+/* The receiver's position fix at `time`: the truth's at time - latency plus the position error, a
+ * first-order Gauss-Markov process in NED metres (stationary from the first fix on). */
+static int gps_position_fix(SensorModel *model, double time, const double normals[3]) {
+    double truth[3];
+    if (!linear_at(model, model->historyPosition, time - model->gpsLatency, truth)) return 0;
+    double *error = model->gpsPositionError;
+    const double decay = model->gpsCount == 0 ? 0.0 : model->gpsPositionDecay;
+    const double innovation = sqrt(1.0 - decay * decay);
+    for (int i = 0; i < 3; ++i) error[i] = decay * error[i] + innovation * model->gpsPositionSigma[i] * normals[i];
+    model->gpsPosition[0] = truth[0] + error[0] / EARTH_RADIUS;
+    model->gpsPosition[1] = truth[1] + error[1] / (EARTH_RADIUS * cos(truth[0]));
+    model->gpsPosition[2] = truth[2] - error[2];
     return 1;
 }
 
 /* The readings at `time` from the truth buffer `truth` (fastrot.plant.Truth.values), written into
- * `out` (gyro, accel, mag, airspeed, GPS velocity). The magnetometer and GPS parts keep their last
- * delivery between deliveries; magCount and gpsCount count the deliveries. */
+ * `out` (gyro, accel, mag, airspeed, GPS velocity), and the GPS's position fix into gpsPosition.
+ * The magnetometer and GPS parts keep their last delivery between deliveries; magCount and
+ * gpsCount count the deliveries. */
 EXPORT int fastrot_sensor_sample(SensorModel *model, const double *truth, double time, double *out) {
     if (!(time > model->lastTime)) return ERROR_TIME_ORDER;
     /* a sample may take a row of every block: none may be used up (the caller refills them) */
     if (model->imuNoise.next >= model->imuNoise.count || model->magNoise.next >= model->magNoise.count ||
-        model->gpsNoise.next >= model->gpsNoise.count)
+        model->gpsNoise.next >= model->gpsNoise.count || model->gpsPositionNoise.next >= model->gpsPositionNoise.count)
         return ERROR_NO_NOISE;
     model->lastTime = time;
     int need = 0;
@@ -250,6 +283,9 @@ EXPORT int fastrot_sensor_sample(SensorModel *model, const double *truth, double
     model->historyTime[head] = time;
     for (int i = 0; i < 9; ++i) model->historyDcm[9 * head + i] = truth[model->truthDcm + i];
     for (int i = 0; i < 3; ++i) model->historyVelocity[3 * head + i] = truth[model->truthVelocity + i];
+    model->historyPosition[3 * head] = truth[model->truthLatitude];
+    model->historyPosition[3 * head + 1] = truth[model->truthLongitude];
+    model->historyPosition[3 * head + 2] = truth[model->truthAltitude];
     model->historyHead = head;
     if (model->historyCount < model->historySize) ++model->historyCount;
 
@@ -268,6 +304,8 @@ EXPORT int fastrot_sensor_sample(SensorModel *model, const double *truth, double
         if (!fastrot_sensor_velocity_at(model, time - model->gpsLatency, velocity)) return ERROR_HISTORY_SHORT;
         const double *noise = next_noise(&model->gpsNoise, 3, NEED_GPS_NOISE, &need);
         for (int i = 0; i < 3; ++i) out[OUT_GPS + i] = velocity[i] + noise[i];
+        const double *normals = next_noise(&model->gpsPositionNoise, 3, NEED_GPS_POSITION_NOISE, &need);
+        if (!gps_position_fix(model, time, normals)) return ERROR_HISTORY_SHORT;
         ++model->gpsCount;
     }
 

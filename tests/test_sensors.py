@@ -321,6 +321,47 @@ def test_attitude_and_velocity_between_steps_interpolate_at_constant_rate():
     np.testing.assert_array_equal(model.attitude_at(-1.0), rotation(0.3))  # before the first truth: held
 
 
+def _fly_north(model: SensorModel, seconds: float, rate_hz: float) -> tuple[list, list]:
+    """A board flying north at 30 m/s and climbing at 2 m/s: (times, GPS positions) at each sample."""
+    truth, times, fixes = Truth(), [], []
+    for k in range(int(seconds * rate_hz)):
+        truth.time = k / rate_hz
+        truth.latitude = 0.8 + 30.0 * truth.time / 6.371e6
+        truth.longitude = 0.15
+        truth.altitude = 500.0 + 2.0 * truth.time
+        sample = model.sample(truth)
+        times.append(truth.time)
+        fixes.append((sample.gps_count, *sample.gps_position))
+    return times, fixes
+
+
+def test_gps_position_is_the_truth_of_latency_ago_without_errors():
+    model = SensorModel(dict(ideal_config(), gps_rate_hz=4.0, gps_latency_s=0.13), seed=0, imu_rate_hz=200.0)
+    times, fixes = _fly_north(model, 3.0, 200.0)
+    assert fixes[0][0] == 1 and fixes[-1][0] == 12  # a fix at 0, 0.25, .. 2.75 s
+    last_fix_time = 2.75 - 0.13
+    assert fixes[-1][1] == pytest.approx(0.8 + 30.0 * max(last_fix_time, 0.0) / 6.371e6, abs=1e-15)
+    assert fixes[-1][2] == 0.15 and fixes[-1][3] == pytest.approx(500.0 + 2.0 * last_fix_time, abs=1e-9)
+
+
+def test_gps_position_error_wanders_with_its_size_and_correlation_time():
+    sigma, correlation_time = (2.0, 3.0, 5.0), 5.0
+    model = SensorModel(dict(ideal_config(), gps_rate_hz=4.0, gps_latency_s=0.0, gps_position_error_m=list(sigma),
+                             gps_position_error_time_s=correlation_time), seed=3, imu_rate_hz=8.0)
+    times, fixes = _fly_north(model, 4000.0, 8.0)
+    fixes = np.array(fixes)
+    new_fix = np.nonzero(np.diff(fixes[:, 0], prepend=0) > 0)[0]
+    fix_times = np.array(times)[new_fix]
+    error = np.stack((  # m, NED
+        (fixes[new_fix, 1] - (0.8 + 30.0 * fix_times / 6.371e6)) * 6371008.8,
+        (fixes[new_fix, 2] - 0.15) * 6371008.8 * np.cos(fixes[new_fix, 1]),
+        -(fixes[new_fix, 3] - (500.0 + 2.0 * fix_times)),
+    ), axis=-1)
+    np.testing.assert_allclose(error.std(axis=0), sigma, rtol=0.1)
+    correlation = [np.corrcoef(error[:-1, i], error[1:, i])[0, 1] for i in range(3)]
+    np.testing.assert_allclose(correlation, math.exp(-0.25 / correlation_time), atol=0.01)
+
+
 def test_a_noise_block_used_up_is_never_read_beyond():
     model = SensorModel(None, seed=0, imu_rate_hz=100.0)
     model._state.imuNoise.next = model._state.imuNoise.count  # as if a refill had been skipped

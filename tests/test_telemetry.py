@@ -112,6 +112,9 @@ def synthetic_step(step: int, shadow_names=tuple(SHADOW_OFFSETS_DEG)):
         airspeed=36.5,
         # a 4 Hz receiver whose first fix comes at 0.5 s; it reads a little off the truth
         gps_velocity=np.array([29.5, 10.5, 19.75]) if step >= 100 else np.zeros(3),
+        # and its position 2 m north of and 3 m below the truth (0.1 s old and off by a few metres)
+        gps_position=(np.array([truth.latitude + 2.0 / 6.371e6, LONGITUDE, truth.altitude - 3.0])
+                      if step >= 100 else np.zeros(3)),
         gps_count=max(0, step // 50 - 1),
     )
     lag = rotation(np.array([1.0, 0.0, 0.0]), math.radians(2.0))
@@ -142,7 +145,7 @@ def synthetic_columns(steps: int, shadow_names=tuple(SHADOW_OFFSETS_DEG)) -> tup
     for attribute in ("dcm", "body_rate", "specific_force", "velocity_ned", "position_ned",
                       "latitude", "longitude", "altitude", "airspeed", "alpha", "beta"):  # fmt: skip
         series[f"truth_{attribute}"] = np.array([np.copy(getattr(row[1], attribute)) for row in rows])
-    for attribute in ("gyro", "accel", "mag", "mag_count", "airspeed", "gps_velocity", "gps_count"):
+    for attribute in ("gyro", "accel", "mag", "mag_count", "airspeed", "gps_velocity", "gps_position", "gps_count"):
         series[f"sensor_{attribute}"] = np.array([getattr(row[2], attribute) for row in rows])
     for index, name in enumerate(("aileron", "elevator", "rudder")):
         series[f"control_{name}"] = np.array([row[5][index] for row in rows])
@@ -701,7 +704,9 @@ def test_flight_and_sensor_messages_carry_the_inputs_in_their_units(tmp_path):
     assert gps.fix_type == mavlink.GPS_FIX_TYPE_3D_FIX and gps.time_usec == EPOCH_UNIX_S * 1e6 + 1e6
     assert gps.vel == round(math.hypot(*sample.gps_velocity[:2]) * 100)
     assert gps.cog == round(math.degrees(math.atan2(sample.gps_velocity[1], sample.gps_velocity[0])) * 100)
-    assert gps.lat == position.lat and gps.alt == position.alt
+    assert gps.lat == round(math.degrees(sample.gps_position[0]) * 1e7) and gps.lat != position.lat
+    assert gps.lon == round(math.degrees(sample.gps_position[1]) * 1e7)
+    assert gps.alt == round(sample.gps_position[2] * 1000) and gps.alt != position.alt
 
     highres = last["HIGHRES_IMU"]
     np.testing.assert_allclose([highres.xgyro, highres.ygyro, highres.zgyro], down(sample.gyro), rtol=1e-6)

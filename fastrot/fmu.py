@@ -3,7 +3,9 @@
 `build(fmi_version)` generates both interface files from the variable table (fmu_src/variables.py),
 compiles the estimator core and the FMI glue with the system C compiler against the FMI headers
 shipped inside the installed fmpy package, and packs the FMU, sources included (so `fmpy compile`
-can rebuild it). Builds are cached by a hash of everything that goes into them.
+can rebuild it). The importer-side libraries the co-simulation drives (fmu_src/fmi2_bank.c, the
+sensor model of sensors/, the loop's steps of loop/) are compiled the same way. Builds are cached by a
+hash of everything that goes into them.
 
 The C sources are found in the source checkout (editable installs, running from the repository)
 or inside the installed package (`pip install .` puts them under fastrot/csrc/).

@@ -747,7 +747,9 @@ class Telemetry:
 
     def update_rows(self, first_row: int, end_row: int, step_s: float, phase_name: str) -> None:
         """`update` for the rows first_row .. end_row - 1, at row * step_s, all flown in `phase_name`.
-        Where every sink is a log process's, noting the first and the last row tells it the same."""
+        Where every sink is a log process's, noting the first and the last row tells it the same: it
+        reads each row's time from the recorded `time` column, which must then hold row * step_s (as
+        the co-simulation records it)."""
         if self._links or self._log_writer is None:
             for row in range(first_row, end_row):
                 self.update(row * step_s, row, phase_name)

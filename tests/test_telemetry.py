@@ -789,6 +789,31 @@ def test_a_log_process_writes_the_same_tlog(tmp_path):
     assert asked[-2:] == [1000, 1501]  # the log process's hand-overs (the in-process batches ask too)
 
 
+@pytest.mark.parametrize("log_process", [False, True], ids=["in_process", "log_process"])
+def test_rows_told_a_segment_at_a_time_give_the_same_tlog(tmp_path, log_process):
+    """The co-simulation tells telemetry of its rows a controller tick's segment at a time
+    (update_rows; with a log process only each segment's first and last row): the same file as
+    told row by row."""
+    series, _ = synthetic_columns(1501)
+    step_s = 1.0 / IMU_RATE_HZ
+    series["time"] = np.arange(1501) * step_s  # row * step, as the loop records its time (update_rows' times)
+    files = {}
+    for segmented in (False, True):
+        path = tmp_path / f"{segmented}.tlog"
+        telemetry = Telemetry([TlogSink(path)], epoch_unix_s=EPOCH_UNIX_S, log_process=log_process and segmented)
+        telemetry.start(series, [str(name) for name in series["shadow_names"]])
+        for first in range(0, 1501, 5 if segmented else 1):  # segments never span a phase change (row 200)
+            end = min(first + (5 if segmented else 1), 1501)
+            phase = str(series["phase_names"][series["phase_index"][first]])
+            if segmented:
+                telemetry.update_rows(first, end, step_s, phase)
+            else:
+                telemetry.update(float(series["time"][first]), first, phase)
+        telemetry.close()
+        files[segmented] = path.read_bytes()
+    assert files[True] == files[False] and len(files[True]) > 10_000
+
+
 def test_a_failing_log_process_is_reported_and_the_run_goes_on(tmp_path, caplog):
     series, _ = synthetic_columns(1201)
     times = series["time"].tolist()

@@ -750,6 +750,8 @@ class Telemetry:
         Where every sink is a log process's, noting the first and the last row tells it the same: it
         reads each row's time from the recorded `time` column, which must then hold row * step_s (as
         the co-simulation records it)."""
+        if end_row <= first_row:
+            return
         if self._links or self._log_writer is None:
             for row in range(first_row, end_row):
                 self.update(row * step_s, row, phase_name)

@@ -41,11 +41,11 @@ surface deflection), so a rate-and-angle loop keeps its bandwidth when its gains
 
 from __future__ import annotations
 
+import ctypes
+import functools
 import math
 
 import numpy as np
-
-STANDARD_GRAVITY = 9.80665  # m/s^2
 
 MODES = ("manual", "stabilize", "recover")
 
@@ -129,38 +129,80 @@ def validate_config(config: dict | None) -> dict[str, float]:
     return merged
 
 
-def clip_unit(value: float) -> float:
-    return -1.0 if value < -1.0 else 1.0 if value > 1.0 else value
+class _ControllerConfig(ctypes.Structure):
+    """controller/stabilization.c's ControllerConfig: DEFAULT_CONFIG's keys in its order, angles
+    in radians."""
+
+    _fields_ = [(name, ctypes.c_double) for name in (
+        "rollKp", "rollKd", "pitchKp", "pitchKd", "yawKd", "turnElevatorMix", "elevatorTrim",
+        "pitchTrim", "maxBank", "maxPitchOffset", "referenceAirspeed", "minGainScale", "maxGainScale",
+        "stopRate", "recoverYawKd", "pullBank", "recoverPitch", "recoverPitchRateGain", "maxLoadFactor",
+        "recoverQKp", "recoverQKi", "recoveredBank", "recoveredRate", "recoveredPitch")]
 
 
-def wrap_pi(angle: float) -> float:
-    return math.remainder(angle, 2.0 * math.pi)
+class _ControllerState(ctypes.Structure):
+    """controller/stabilization.c's Controller, field by field (checked against its size when loaded)."""
+
+    _fields_ = [("config", _ControllerConfig), ("mode", ctypes.c_int64), ("stage", ctypes.c_int64),
+                ("recovered", ctypes.c_int64), ("recoveredTime", ctypes.c_double), ("updated", ctypes.c_int64),
+                ("lastTime", ctypes.c_double), ("pitchRateIntegral", ctypes.c_double),
+                ("lastElevator", ctypes.c_double)]
+
+
+@functools.cache
+def _library() -> ctypes.CDLL:
+    from fastrot.fmu import build_controller_library
+
+    library = ctypes.CDLL(str(build_controller_library()))
+    library.fastrot_controller_size.restype = ctypes.c_int64
+    if library.fastrot_controller_size() != ctypes.sizeof(_ControllerState):
+        raise RuntimeError("fastrot.controller._ControllerState no longer matches controller/stabilization.c's Controller")
+    library.fastrot_controller_update.restype = ctypes.c_int
+    library.fastrot_controller_update.argtypes = (
+        ctypes.c_void_p, ctypes.c_double, ctypes.c_int64, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_double,
+        ctypes.c_void_p, ctypes.c_void_p)
+    return library
+
+
+#: the C configuration field of each key; keys ending in _deg or _dps are given to C in radians
+_CONFIG_FIELDS = dict(zip(DEFAULT_CONFIG, (name for name, _ in _ControllerConfig._fields_), strict=True))
 
 
 class Controller:
-    """Stabilization and recovery on a (possibly estimated) DCM; see the module docstring."""
+    """Stabilization and recovery on a (possibly estimated) DCM; see the module docstring. The laws
+    run in C (controller/stabilization.c), on the state this object holds: the co-simulation loop
+    calls them itself at its controller ticks (`update_arguments`)."""
 
     def __init__(self, config: dict | None = None) -> None:
         self.config = validate_config(config)
-        c = self.config
-        # angles to radians once, so update() does plain arithmetic
-        self._pitch_trim = math.radians(c["pitch_trim_deg"])
-        self._max_bank = math.radians(c["max_bank_deg"])
-        self._max_pitch_offset = math.radians(c["max_pitch_offset_deg"])
-        self._stop_rate = math.radians(c["recover_stop_rate_dps"])
-        self._pull_bank = math.radians(c["recover_pull_bank_deg"])
-        self._recover_pitch = math.radians(c["recover_pitch_deg"])
-        self._recovered_bank = math.radians(c["recovered_bank_deg"])
-        self._recovered_rate = math.radians(c["recovered_rate_dps"])
-        self._recovered_pitch = math.radians(c["recovered_pitch_deg"])
-        #: when the current recovery reached wings level, pulled out (s); None until then
-        self.recovered_time: float | None = None
-        #: the recovery stage of the last update (one of RECOVERY_STAGES), None outside "recover"
-        self.recovery_stage: str | None = None
-        self._mode: str | None = None
-        self._last_time: float | None = None
-        self._pitch_rate_integral = 0.0
-        self._last_elevator = self.config["elevator_trim"]
+        self._library = _library()
+        self._state = _ControllerState()
+        for key, value in self.config.items():
+            radians = key.endswith(("_deg", "_dps"))
+            setattr(self._state.config, _CONFIG_FIELDS[key], math.radians(value) if radians else value)
+        self._state.mode = -1
+        self._state.stage = -1
+        self._state.lastElevator = self.config["elevator_trim"]
+        self._pointer = ctypes.addressof(self._state)
+        self._commands = np.zeros(3)
+        self._stick = np.zeros(3)
+
+    @property
+    def recovered_time(self) -> float | None:
+        """When the current recovery reached wings level, pulled out (s); None until then."""
+        return self._state.recoveredTime if self._state.recovered else None
+
+    @property
+    def recovery_stage(self) -> str | None:
+        """The recovery stage of the last update (one of RECOVERY_STAGES), None outside "recover"."""
+        return None if self._state.stage < 0 else RECOVERY_STAGES[self._state.stage]
+
+    @property
+    def update_arguments(self) -> tuple[int, int, int]:
+        """For a caller that updates the controller from C (fastrot.cosim): the addresses of
+        fastrot_controller_update, of this controller's state and of its `recovered` flag."""
+        function = ctypes.cast(self._library.fastrot_controller_update, ctypes.c_void_p).value
+        return function, self._pointer, self._pointer + _ControllerState.recovered.offset
 
     def update(
         self,
@@ -179,155 +221,13 @@ class Controller:
                 f"controller needs a 3x3 dcm, 3 body rates and 3 stick values; got shapes "
                 f"{np.shape(dcm)}, {np.shape(body_rate)}, {len(stick)}"
             )
-        dt = 0.0 if self._last_time is None else time_s - self._last_time
-        if dt < 0.0:
-            raise ValueError(f"controller time went backwards: {time_s} s after {self._last_time} s")
-        self._last_time = time_s
-        entering = mode != self._mode
-        self._mode = mode
-
-        commands = self._commands(mode, entering, time_s, dt, dcm, body_rate, airspeed, stick)
-        self._last_elevator = commands[1]
-        return commands
-
-    def _commands(self, mode, entering, time_s, dt, dcm, body_rate, airspeed, stick) -> tuple[float, float, float]:
-        if mode == "manual":
-            self.recovery_stage = None
-            return clip_unit(float(stick[0])), clip_unit(float(stick[1])), clip_unit(float(stick[2]))
-
-        bank = math.atan2(dcm[2][1], dcm[2][2])
-        pitch = -math.asin(max(-1.0, min(1.0, dcm[2][0])))
-        roll_rate, pitch_rate, yaw_rate = float(body_rate[0]), float(body_rate[1]), float(body_rate[2])
-        scale = self._gain_scale(airspeed)
-
-        if mode == "stabilize":
-            self.recovery_stage = None
-            return self._stabilize(
-                bank, pitch, roll_rate, pitch_rate, yaw_rate, scale,
-                target_bank=float(stick[0]) * self._max_bank,
-                target_pitch=self._pitch_trim + float(stick[1]) * self._max_pitch_offset,
-                rudder_stick=float(stick[2]),
-            )
-
-        if entering:
-            self.recovered_time = None
-            self.recovery_stage = RECOVERY_STAGES[0]
-            # The pitch-rate loop starts from the elevator flown until now, or from the trim if that
-            # was further up: "neutral or forward stick" while the rotation is stopped, as below.
-            # From a zero-lift dive the step to the glide trim would itself be a 3 g pull while the
-            # roll is still being stopped; from a spin's full up elevator the trim unstalls the wing.
-            trim = self.config["elevator_trim"]
-            self._pitch_rate_integral = (min(self._last_elevator, trim) - trim) / scale
-        return self._recover(time_s, dt, bank, pitch, roll_rate, pitch_rate, yaw_rate, scale, airspeed)
-
-    # ------------------------------------------------------------------------------------------
-
-    def _gain_scale(self, airspeed: float) -> float:
-        c = self.config
-        if not airspeed > 0.0:  # also catches NaN: no airspeed -> the most authority allowed
-            return c["max_gain_scale"]
-        return min(c["max_gain_scale"], max(c["min_gain_scale"], c["reference_airspeed"] / airspeed))
-
-    def _roll_to(self, target_bank: float, bank: float, roll_rate: float, scale: float) -> float:
-        c = self.config
-        return scale * (c["roll_kp"] * wrap_pi(target_bank - bank) - c["roll_kd"] * roll_rate)
-
-    def _stabilize(
-        self,
-        bank: float,
-        pitch: float,
-        roll_rate: float,
-        pitch_rate: float,
-        yaw_rate: float,
-        scale: float,
-        target_bank: float,
-        target_pitch: float,
-        rudder_stick: float,
-    ) -> tuple[float, float, float]:
-        c = self.config
-        aileron = self._roll_to(target_bank, bank, roll_rate, scale)
-        # a banked wing needs 1/cos(bank) of the lift to hold height; capped beyond 60 deg of bank
-        turn_lift = min(1.0, 1.0 / max(0.5, abs(math.cos(bank))) - 1.0)
-        elevator = (
-            c["elevator_trim"]
-            + scale * (c["pitch_kp"] * (target_pitch - pitch) - c["pitch_kd"] * pitch_rate)
-            + c["turn_elevator_mix"] * turn_lift
-        )
-        rudder = rudder_stick - scale * c["yaw_kd"] * yaw_rate
-        return clip_unit(aileron), clip_unit(elevator), clip_unit(rudder)
-
-    def _recover(
-        self,
-        time_s: float,
-        dt: float,
-        bank: float,
-        pitch: float,
-        roll_rate: float,
-        pitch_rate: float,
-        yaw_rate: float,
-        scale: float,
-        airspeed: float,
-    ) -> tuple[float, float, float]:
-        c = self.config
-        rate = math.sqrt(roll_rate * roll_rate + pitch_rate * pitch_rate + yaw_rate * yaw_rate)
-        # the pull-out itself is a pitch rate, so "still rotating" looks at roll and yaw only
-        roll_yaw_rate = math.sqrt(roll_rate * roll_rate + yaw_rate * yaw_rate)
-
-        # The stages only move forward, except that a bank wobble during the pull goes back to
-        # levelling: the levelling roll itself is faster than the stop threshold, so going back to
-        # "stop the rotation" on rate alone would fight it tick by tick.
-        stage = self.recovery_stage
-        if stage != "recovered":
-            if abs(bank) < self._recovered_bank and rate < self._recovered_rate and pitch >= self._recovered_pitch:
-                self.recovered_time = time_s
-                stage = "recovered"
-            elif stage == "stop_rotation" and roll_yaw_rate > self._stop_rate:
-                pass
-            elif stage == "pull_out" and abs(bank) < 2.0 * self._pull_bank:
-                pass  # hysteresis: a small bank wobble does not drop the pull
-            elif abs(bank) > self._pull_bank:
-                stage = "level_wings"
-            else:
-                stage = "pull_out"
-        self.recovery_stage = stage
-
-        if stage == "recovered":
-            # wings level by the stabilize laws; the elevator stays on the pitch-rate loop below
-            # (holding level flight), so its trim carries over instead of jumping
-            aileron, _, rudder = self._stabilize(
-                bank, pitch, roll_rate, pitch_rate, yaw_rate, scale,
-                target_bank=0.0, target_pitch=self._pitch_trim, rudder_stick=0.0,
-            )
-        elif stage == "stop_rotation":
-            # the roll damper alone: the roll mode settles within a controller tick, so a larger or
-            # unscheduled gain limit-cycles full left / full right at 40 Hz instead of stopping faster
-            aileron = -scale * c["roll_kd"] * roll_rate
-            rudder = -c["recover_yaw_kd"] * yaw_rate
-        else:
-            aileron = self._roll_to(0.0, bank, roll_rate, scale)
-            rudder = -scale * c["yaw_kd"] * yaw_rate
-
-        # Elevator: a pitch-rate loop in every stage. While stopping the rotation and rolling level
-        # the wing is unloaded (q -> 0: breaks a stall, and pulling while banked would tighten a
-        # spiral); the pull-out then commands a pitch rate towards the recovery pitch. Every
-        # command is capped by the load factor: in a steady pull the wing carries V*q/g besides
-        # gravity's cos(pitch)*cos(bank), so q_max = g (n_max - cos(pitch) cos(bank)) / V. At dive
-        # speeds the glider pulls g's with the elevator neutral, so the cap matters in every stage.
-        speed = airspeed if airspeed > 1.0 else 1.0
-        max_pitch_rate = STANDARD_GRAVITY * (c["max_load_factor"] - math.cos(pitch) * math.cos(bank)) / speed
-        if stage == "pull_out":
-            pitch_rate_command = c["recover_pitch_rate_gain"] * (self._recover_pitch - pitch)
-        elif stage == "recovered":
-            pitch_rate_command = c["recover_pitch_rate_gain"] * (self._pitch_trim - pitch)
-        else:
-            pitch_rate_command = 0.0
-        pitch_rate_error = min(max_pitch_rate, pitch_rate_command) - pitch_rate
-        loop_elevator = c["elevator_trim"] + scale * (c["recover_q_kp"] * pitch_rate_error + self._pitch_rate_integral)
-        # while stopping the rotation: neutral or forward stick only, up elevator keeps a spinning
-        # wing stalled
-        elevator = min(loop_elevator, c["elevator_trim"]) if stage == "stop_rotation" else loop_elevator
-        # the integral trims the elevator the dive speed needs; it runs only while its output is
-        # what is flown, neither saturated nor overridden (anti-windup)
-        if elevator == loop_elevator and -1.0 < elevator < 1.0:
-            self._pitch_rate_integral += c["recover_q_ki"] * pitch_rate_error * dt
-        return clip_unit(aileron), clip_unit(elevator), clip_unit(rudder)
+        dcm = np.ascontiguousarray(dcm, dtype=np.float64)
+        body_rate = np.ascontiguousarray(body_rate, dtype=np.float64)
+        self._stick[:] = stick
+        if self._library.fastrot_controller_update(
+            self._pointer, float(time_s), MODES.index(mode), dcm.ctypes.data, body_rate.ctypes.data,
+            float(airspeed), self._stick.ctypes.data, self._commands.ctypes.data,
+        ):
+            raise ValueError(f"controller time went backwards: {time_s} s after {self._state.lastTime} s")
+        aileron, elevator, rudder = self._commands.tolist()
+        return aileron, elevator, rudder

@@ -50,6 +50,7 @@ _BANK_SOURCE = "fmi2_bank.c"  # importer-side helper, not part of the FMU
 _SENSOR_SOURCES = ("sensor_model.c",)  # the co-simulation's sensor model, not part of the FMU
 _LOOP_SOURCES = ("jsbsim_plant.c", "cosim_loop.c")  # the co-simulation loop's C side
 _MAVLINK_SOURCES = ("mavlink_frame.c",)  # telemetry's packet framing
+_CONTROLLER_SOURCES = ("stabilization.c",)  # the stabilization controller the co-simulation flies
 
 
 class FmuBuildError(RuntimeError):
@@ -180,6 +181,13 @@ def build_sensor_library() -> Path:
     """The shared library of sensors/sensor_model.c (fastrot.sensors.SensorModel samples with
     it), compiled like the FMU and cached the same way."""
     return _build_library(_project_sources("sensors", _SENSOR_SOURCES), "fastrot_sensors", "the sensor model", [], ())
+
+
+def build_controller_library() -> Path:
+    """The shared library of controller/stabilization.c (fastrot.controller.Controller, and the
+    co-simulation loop's controller ticks), compiled like the FMU and cached the same way."""
+    return _build_library(_project_sources("controller", _CONTROLLER_SOURCES), "fastrot_controller",
+                          "the stabilization controller", [], ())
 
 
 def build_loop_library() -> Path:

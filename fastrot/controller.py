@@ -5,6 +5,9 @@
 +elevator pitches the nose up, +rudder yaws the nose right. `dcm` is body (FRD) -> earth (NED),
 `body_rate` the gyro (rad/s), `airspeed` m/s; the co-simulation passes the *estimated* DCM (or the
 truth, for the truth-flown reference), so whatever the estimator gets wrong, the controller flies.
+The laws run in C (controller/stabilization.c, which follows this description line by line); this
+module holds their configuration, checks it and calls them. The co-simulation loop calls them from
+C at its controller ticks, on the same state.
 
 Modes
 - "manual": the stick goes straight to the surfaces (the scenario's open-loop manoeuvre).

@@ -5,7 +5,8 @@ Order of operations at IMU sample k (time t_k = k / imu_rate):
 1. the plant integrates to t_k in whole physics steps, holding the surface commands set at the last
    controller tick (a zero-order hold: commands act from the physics step after the tick);
 2. the sensors sample the truth at t_k (the magnetometer delivers a sample that is `latency` old);
-3. on controller ticks (every imu_rate / controller_rate samples) the phase logic runs, then the
+3. on controller ticks (every imu_rate / controller_rate samples) the phase clock checks whether
+   the phase is over (on its time limit, or its condition on the truth sampled at t_k), then the
    controller reads the estimate for t_k (or the truth at t_k, when flying on truth) and sets the
    surface commands for the physics steps after t_k;
 4. the estimator FMU the controller flies on has its estimate for t_k recorded and consumes the
@@ -13,15 +14,17 @@ Order of operations at IMU sample k (time t_k = k / imu_rate):
    calls made from C). As FMI defines it, its outputs then stand for t_k + h: they are the
    estimate that step 3 uses at the next sample;
 5. the rest of the step is recorded (truth, sensor sample and controls at t_k), which completes
-   row k, and telemetry is told of it;
+   row k; telemetry is told of the rows HAND_ON_ROWS at a time, and at each phase change;
 6. the shadow estimators do what step 4 does, on the recorded sample of t_k, on a thread of their
    own a few rows behind (fastrot.estimator.BackgroundBank): nothing in the loop waits for them,
    telemetry waits before it reads their rows, and the run waits for them at its end. Each gets
    the same FMI calls in the same order as if it were stepped in step 4.
 
-Between two controller ticks steps 1, 2, 4 and 5 run in C (loop/cosim_loop.c, through `_Steps`),
-with the plant, sensor model, bank and recorder of the Python objects; for a plant that Python
-advances (the turntable) one step at a time, around its `advance`.
+Steps 1-5 run in C (loop/cosim_loop.c, through `_Steps`), with the plant, sensor model, controller,
+bank and recorder of the Python objects, for HAND_ON_ROWS rows at a time or up to the next
+phase change; back in Python the rows are handed on and a phase change noted. A plant that Python
+advances, or whose controls Python sets (the turntable; the glider where it cannot be stepped from
+C), is advanced, and has its controls set, from Python at each step (each tick) in between.
 
 So the estimate for t_k is built from the samples up to t_(k-1) (the gyro integrated over the
 interval that ends at t_k), it is compared with the truth of the same instant, and the controller
@@ -37,6 +40,7 @@ or Ctrl-C, and `simulate` returns what was recorded with a status saying why it 
 from __future__ import annotations
 
 import ctypes
+import enum
 import math
 import time
 from dataclasses import dataclass, field
@@ -44,19 +48,20 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from fastrot.plant import TRUTH_LAYOUT, Plant, PlantStatus
-from fastrot.scenario import Phase, Scenario, ScenarioError
+from fastrot.scenario import CONDITION_SIGNALS, Phase, Scenario, ScenarioError
 from fastrot.shared import shared_zeros
 
 SENSOR_LAYOUT = (("gyro", 0, (3,)), ("accel", 3, (3,)), ("mag", 6, (3,)), ("airspeed", 9, ()),
                  ("gps_velocity", 10, (3,)))
 CONTROL_LAYOUT = (("aileron", 0, ()), ("elevator", 1, ()), ("rudder", 2, ()))
 GPS_POSITION_LAYOUT = (("gps_position", 0, (3,)),)  # the receiver's latitude, longitude (rad), altitude (m)
-# The shadows' thread is handed recorded rows at least this many at a time (0.5 s at 200 Hz, at the
-# first controller tick that reaches them): each wake-up costs the loop about 25 us (the woken
-# thread takes the loop's core for a moment); in the flagship 152 of them cost 3 ms, and 400 or
-# 1000 rows at a time made no difference within noise. Telemetry waits for the rows it reads (every
-# 5 s of a tlog; every 0.25 s of a live stream, which is paced anyway).
-SHADOW_PUBLISH_ROWS = 100
+# The C loop returns to Python every this many recorded rows (0.5 s at 200 Hz), and at each phase
+# change, to hand the rows on: to the shadows' thread, to telemetry and to the progress bar. Each
+# wake-up of the shadows' thread costs the loop about 25 us (the woken thread takes the loop's core
+# for a moment); in the flagship 152 of them cost 3 ms, and 400 or 1000 rows at a time made no
+# difference within noise. Telemetry waits for the rows it reads (every 5 s of a tlog; every 0.25 s
+# of a live stream, which is paced anyway and so is sent in bursts of 0.5 s of flight).
+HAND_ON_ROWS = 100
 
 
 class Status:
@@ -82,57 +87,95 @@ class RunResult:
     true_gyro_scale: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
 
+class _LoopPhase(ctypes.Structure):
+    """loop/cosim_loop.c's LoopPhase: a scenario phase as the C phase clock and ticks read it."""
+
+    _fields_ = [("duration", ctypes.c_double), ("stick", ctypes.c_double * 3), ("untilAbove", ctypes.c_double),
+                ("untilBelow", ctypes.c_double), ("mode", ctypes.c_int64), ("untilSignal", ctypes.c_int64)]
+
+
 class _CosimLoop(ctypes.Structure):
     """loop/cosim_loop.c's CosimLoop, field by field (checked against its size when loaded)."""
 
     _fields_ = [(name, ctypes.c_void_p) for name in
-                ("advance", "plant", "truth", "sample", "sensors", "sampleValues", "magCount", "gpsCount",
-                 "bankStep", "bank")] + [
+                ("advance", "setControls", "plant", "truth", "sample", "sensors", "sampleValues", "magCount",
+                 "gpsCount", "controllerUpdate", "controller", "recovered", "controllerDcm", "controllerRate",
+                 "controllerAirspeed", "controls", "bankStep", "bank")] + [
         ("count", ctypes.c_size_t)] + [(name, ctypes.c_void_p) for name in
         ("components", "times", "haveCounts", "lastCounts", "outputs", "records", "statuses")] + [
         ("h", ctypes.c_double), ("counts", ctypes.c_int32 * 2), ("rows", ctypes.c_int64)] + [
         (name, ctypes.c_void_p) for name in
         ("timeColumn", "phaseColumn", "magColumn", "gpsColumn")] + [
         ("copyCount", ctypes.c_int64), ("copySources", ctypes.c_void_p * 4), ("copyTables", ctypes.c_void_p * 4),
-        ("copyWidths", ctypes.c_int64 * 4)] + [(name, ctypes.c_int64) for name in
-        ("phaseIndex", "sampledStep", "recordedRows", "plantStatus", "sampleResult", "bankResult")]
+        ("copyWidths", ctypes.c_int64 * 4), ("phases", ctypes.c_void_p), ("phaseCount", ctypes.c_int64),
+        ("controllerEvery", ctypes.c_int64), ("phaseIndex", ctypes.c_int64), ("phaseStart", ctypes.c_double)] + [
+        (name, ctypes.c_int64) for name in
+        ("advancedStep", "sampledStep", "clockStep", "tickedStep", "recordedRows", "plantStatus", "sampleResult",
+         "bankResult")]
 
 
 # loop/cosim_loop.c's reasons for stopping
-_STOP_PLANT, _STOP_SENSORS, _STOP_BANK, _STOP_ROWS = 1, 2, 3, 4
+(_STOP_PLANT, _STOP_SENSORS, _STOP_BANK, _STOP_ROWS, _STOP_ADVANCE, _STOP_CONTROLS, _STOP_PHASE, _STOP_END,
+ _STOP_CONTROLLER, _STOP_COMMANDS) = range(1, 11)
+# loop/cosim_loop.c's condition signals, in its order
+_LOOP_SIGNALS = ("airspeed_mps", "altitude_m", "height_agl_m", "body_rate_dps", "roll_deg", "pitch_deg", "recovered")
+if set(_LOOP_SIGNALS) != set(CONDITION_SIGNALS):
+    raise RuntimeError("fastrot.scenario.CONDITION_SIGNALS changed; update loop/cosim_loop.c and _LOOP_SIGNALS")
 
 
-def _loop_functions():
+def _loop_function():
     from fastrot.fmu import loop_library
 
     library = loop_library()
     library.fastrot_loop_size.restype = ctypes.c_size_t
     if library.fastrot_loop_size() != ctypes.sizeof(_CosimLoop):
         raise RuntimeError("fastrot.cosim._CosimLoop no longer matches loop/cosim_loop.c's CosimLoop")
-    functions = (library.fastrot_loop_sample, library.fastrot_loop_record, library.fastrot_loop_fly)
-    for function in functions:
-        function.restype = ctypes.c_int
-    library.fastrot_loop_sample.argtypes = library.fastrot_loop_record.argtypes = (ctypes.c_void_p, ctypes.c_int64)
-    library.fastrot_loop_fly.argtypes = (ctypes.c_void_p, ctypes.c_int64, ctypes.c_int64)
-    return functions
+    library.fastrot_loop_run.restype = ctypes.c_int
+    library.fastrot_loop_run.argtypes = (ctypes.c_void_p, ctypes.c_int64)
+    return library.fastrot_loop_run
+
+
+class _Event(enum.Enum):
+    """Why `_Steps.run` returned."""
+
+    ROWS = "the rows asked for are recorded"
+    PHASE = "the next phase starts at the tick of `_Steps.sampled`"
+    END = "the last phase is over at the tick of `_Steps.sampled` (not recorded)"
+    PLANT = "the plant stopped (`_Steps.plant_status`)"
 
 
 class _Steps:
-    """Steps 1, 2, 4 and 5 of the module docstring's order, from C (loop/cosim_loop.c), on the
-    run's plant, sensor model, flown estimator's bank and recorder: `sample(k)` (steps 1-2),
-    `record(k)` (4-5), and `fly(k, to)`, everything from recording step k to sampling step `to`.
-    `sampled` is the last step sampled, `recorded` the rows recorded; a plant that stops is
-    returned as its status, a sensor's or the estimator's error raised (`step` then says where)."""
+    """The module docstring's steps 1-5, from C (loop/cosim_loop.c), on the run's plant, sensor
+    model, controller, flown estimator's bank and recorder, over the scenario's phases: `run(rows)`
+    samples, ticks and records steps until `rows` rows are recorded or an `_Event` needs the caller.
+    Whatever else needs Python it does itself: advancing a plant that Python advances, setting its
+    controls, refilling a noise block. `sampled` is the last step sampled, `recorded` the rows
+    recorded, `phase_index` the phase flown; a sensor's, the controller's or the estimator's error is
+    raised (`step` then says where)."""
 
-    def __init__(self, plant: Plant, sensors, bank, recorder: "Recorder", imu_dt: float, sampled: int) -> None:
-        self._sample_step, self._record_step, self._fly = _loop_functions()
+    def __init__(self, plant: Plant, sensors, controller, controller_inputs: tuple, controls: np.ndarray, bank,
+                 recorder: "Recorder", phases: list[Phase], controller_every: int, imu_dt: float,
+                 sampled: int) -> None:
+        from fastrot.controller import MODES
+
+        self._run = _loop_function()
         loop = self._loop = _CosimLoop()
         self._plant, self._sensors, self._bank = plant, sensors, bank
-        self._native = getattr(plant, "advance_arguments", None)
-        if self._native is not None:
-            loop.advance, loop.plant = self._native
-        loop.truth = plant.truth.values.ctypes.data
+        native = getattr(plant, "native_arguments", None)
+        if native is not None:
+            loop.advance, loop.setControls, loop.plant = native
+        truth = plant.truth.values
+        loop.truth = truth.ctypes.data
         loop.sample, loop.sensors, loop.sampleValues, loop.magCount, loop.gpsCount = sensors.sample_arguments
+        loop.controllerUpdate, loop.controller, loop.recovered = controller.update_arguments
+        # the dcm (3x3), body rate (3) and airspeed (1) the controller flies on, each contiguous
+        self._inputs = controller_inputs  # kept alive with the pointers to them
+        if any(not array.flags.c_contiguous for array in controller_inputs):
+            raise ValueError("the controller's inputs must be contiguous views of the buffers the loop updates")
+        loop.controllerDcm, loop.controllerRate, loop.controllerAirspeed = (
+            array.ctypes.data for array in controller_inputs)
+        self.controls = controls
+        loop.controls = controls.ctypes.data
         (loop.bankStep, loop.bank, loop.count, loop.components, loop.times, loop.haveCounts, loop.lastCounts,
          loop.outputs, loop.records, loop.statuses) = bank.step_arguments
         loop.h = self.imu_dt = imu_dt
@@ -148,7 +191,20 @@ class _Steps:
         for index, (source, table) in enumerate(copies):
             loop.copySources[index], loop.copyTables[index] = source.ctypes.data, table.ctypes.data
             loop.copyWidths[index] = source.size
-        loop.sampledStep = self.step = sampled  # the steps up to `sampled` are sampled already
+        none = math.nan
+        self._phases = (_LoopPhase * len(phases))(*(
+            _LoopPhase(phase.duration_s, tuple(phase.stick),
+                       none if phase.until_above is None else phase.until_above,
+                       none if phase.until_below is None else phase.until_below,
+                       MODES.index(phase.mode),
+                       -1 if phase.until_signal is None else _LOOP_SIGNALS.index(phase.until_signal))
+            for phase in phases))
+        loop.phases, loop.phaseCount = ctypes.addressof(self._phases), len(phases)
+        loop.controllerEvery = controller_every
+        loop.phaseIndex, loop.phaseStart = 0, 0.0
+        loop.advancedStep = loop.sampledStep = self.step = sampled  # the steps up to `sampled` are sampled already
+        loop.clockStep = loop.tickedStep = -1
+        self.plant_status: PlantStatus | None = None
         self._pointer = ctypes.addressof(loop)
 
     @property
@@ -159,57 +215,52 @@ class _Steps:
     def recorded(self) -> int:
         return self._loop.recordedRows
 
-    def set_phase(self, index: int) -> None:
-        self._loop.phaseIndex = index
+    @property
+    def phase_index(self) -> int:
+        return self._loop.phaseIndex
 
-    def sample(self, k: int) -> PlantStatus | None:
-        self.step = k
-        if self._native is None:
-            status = self._plant.advance(k * self.imu_dt)
-            if status is not PlantStatus.RUNNING:
-                return status
-        return self._settle(self._sample_step(self._pointer, k))
-
-    def record(self, k: int) -> None:
-        self.step = k
-        self._settle(self._record_step(self._pointer, k))
-
-    def fly(self, k: int, to: int) -> PlantStatus | None:
-        """Record step k, then sample and record the steps after it, sampling `to` last (its
-        controller tick comes before its record). Returns the plant's status if it stopped."""
-        if self._native is None:
-            self.record(k)
-            for step in range(k + 1, to + 1):
-                status = self.sample(step)
-                if status is not None:
-                    return status
-                if step < to:
-                    self.record(step)
-            return None
-        while True:
-            stop = self._fly(self._pointer, k, to)
-            if not stop:  # every step done: `to` sampled
-                self.step = to
-                return None
-            self.step = self._loop.recordedRows if stop in (_STOP_BANK, _STOP_ROWS) else self._loop.sampledStep + 1
-            status = self._settle(stop)
-            if status is not None or self.sampled == to:
-                return status
-            k = self.sampled  # a noise block was refilled: go on from the sampled step
-
-    def _settle(self, stop: int) -> PlantStatus | None:
+    def run(self, rows: int) -> _Event:
+        """Sample, tick and record steps until `rows` rows are recorded, or an event says why not."""
         loop = self._loop
-        if stop == _STOP_PLANT:
-            return self._plant.advance(self.step * self.imu_dt)  # the stopped plant's status, brought up to date
-        if stop == _STOP_SENSORS:
-            self._sensors.settle(loop.sampleResult, self.step * self.imu_dt)
-        elif stop == _STOP_BANK:
+        while True:
+            stop = self._run(self._pointer, rows)
+            self.step = loop.recordedRows  # the step it was at: sampled, ticked or recorded next
+            if stop == 0:
+                return _Event.ROWS
+            if stop == _STOP_PHASE:
+                return _Event.PHASE
+            if stop == _STOP_END:
+                return _Event.END
+            if stop == _STOP_ADVANCE:
+                status = self._plant.advance(self.step * self.imu_dt)
+                if status is not PlantStatus.RUNNING:
+                    self.plant_status = status
+                    return _Event.PLANT
+                loop.advancedStep = self.step
+            elif stop == _STOP_PLANT:
+                # the stopped plant's status, brought up to date
+                self.plant_status = self._plant.advance(self.step * self.imu_dt)
+                return _Event.PLANT
+            elif stop == _STOP_CONTROLS:
+                self._plant.set_controls(*self.controls.tolist())
+            elif stop == _STOP_SENSORS:
+                self._sensors.settle(loop.sampleResult, self.step * self.imu_dt)
+            else:
+                self._raise(stop)
+
+    def _raise(self, stop: int) -> None:
+        loop = self._loop
+        if stop == _STOP_BANK:
             from fastrot.estimator import EstimatorError
 
             raise EstimatorError(self._bank.failure_message(loop.bankResult, self.imu_dt))
-        elif stop == _STOP_ROWS:
+        if stop == _STOP_ROWS:
             raise IndexError(f"the loop: step {self.step} is beyond the recorder's {loop.rows} rows")
-        return None
+        if stop == _STOP_CONTROLLER:
+            raise ValueError(f"the controller refused the tick at step {self.step}: its time went backwards")
+        if stop == _STOP_COMMANDS:
+            raise ValueError(f"the controller's commands are not finite: {self.controls.tolist()}")
+        raise RuntimeError(f"the loop stopped for an unknown reason ({stop})")
 
 
 class Recorder:
@@ -273,36 +324,12 @@ def build_plant(scenario: Scenario) -> Plant:
     return Turntable(**config)
 
 
-class _PhaseClock:
-    """Which phase is flown, and when it ends (on its time limit or its `until` condition)."""
-
-    def __init__(self, phases: list[Phase]) -> None:
-        self.phases = phases
-        self.index = 0
-        self.start_s = 0.0
-        self.start_times = [0.0]
-
-    @property
-    def phase(self) -> Phase:
-        return self.phases[self.index]
-
-    def advance(self, time_s: float, signals) -> bool:
-        """Move on to the next phase when the current one is over; False when the last one is."""
-        phase = self.phases[self.index]
-        over = time_s >= self.start_s + phase.duration_s - 1e-9
-        if not over and phase.until_signal is not None:
-            value = signals(phase.until_signal)
-            over = (phase.until_above is not None and value > phase.until_above) or (
-                phase.until_below is not None and value < phase.until_below
-            )
-        if not over:
-            return True
-        if self.index + 1 == len(self.phases):
-            return False
-        self.index += 1
-        self.start_s = time_s
-        self.start_times.append(time_s)
-        return True
+def _view(values: np.ndarray, layout: tuple, name: str) -> np.ndarray:
+    """The slice of the flat buffer `values` that `layout` (TRUTH_LAYOUT, SENSOR_LAYOUT) names."""
+    for field_name, start, shape in layout:
+        if field_name == name:
+            return values[start:start + (int(np.prod(shape)) if shape else 1)]
+    raise KeyError(name)
 
 
 def _error_reason(error: Exception, time_s: float) -> str:
@@ -363,24 +390,20 @@ def simulate(
     shadow_bank = BackgroundBank(shadows.values()) if shadows else None
     recorder = Recorder(max_steps)
     controls = np.zeros(3)
-    clock = _PhaseClock(scenario.phases)
+    phase_index, phase_start_times = 0, [0.0]
     recoveries: list[list] = []  # [command time, recovered time, end time] per entry into "recover"
-    previous_mode = None
+    modes_flown: list[str] = []
 
-    def signal(name: str) -> float:
-        if name == "recovered":
-            return 0.0 if controller.recovered_time is None else 1.0
-        if name == "airspeed_mps":
-            return truth.airspeed
-        if name == "altitude_m":
-            return truth.altitude
-        if name == "height_agl_m":
-            return truth.height_agl
-        if name == "body_rate_dps":
-            return math.degrees(math.sqrt(float(truth.body_rate @ truth.body_rate)))
-        if name == "roll_deg":
-            return math.degrees(math.atan2(truth.dcm[2, 1], truth.dcm[2, 2]))
-        return math.degrees(-math.asin(max(-1.0, min(1.0, truth.dcm[2, 0]))))  # pitch_deg
+    def phase_started(time_s: float) -> None:
+        """A new recovery where the phase that starts enters "recover" (the controller starts one
+        too), the end of one where it leaves it."""
+        mode = scenario.phases[phase_index].mode
+        previous = modes_flown[-1] if modes_flown else None
+        if mode == "recover" and previous != "recover":
+            recoveries.append([time_s, None, None])
+        elif mode != "recover" and previous == "recover":
+            recoveries[-1][2] = time_s
+        modes_flown.append(mode)
 
     status, reason = Status.COMPLETED, "all phases flown"
     wall_start = time.perf_counter()
@@ -406,46 +429,36 @@ def simulate(
                             wait_for_rows=shadow_bank.wait if shadow_bank is not None else None)
         if shadow_bank is not None:  # the flown estimator reads the sensor model's buffer, the shadows its records
             shadow_bank.start(samples, recorder.mag_count, recorder.gps_count, imu_dt)
-        steps = _Steps(plant, sensors, bank, recorder, imu_dt, sampled=0)
+        if fly_on == "truth":
+            inputs = (truth.dcm, truth.body_rate, _view(truth.values, TRUTH_LAYOUT, "airspeed"))
+        else:
+            inputs = (estimator.dcm, sample.gyro, _view(sample.values, SENSOR_LAYOUT, "airspeed"))
+        steps = _Steps(plant, sensors, controller, inputs, controls, bank, recorder, scenario.phases,
+                       controller_every, imu_dt, sampled=0)
         published = told = 0
-        k = 0
+        phase_started(0.0)
         while plant_status is PlantStatus.RUNNING:
-            if k % controller_every == 0:
-                t = k * imu_dt
-                truth.time = t
-                if not clock.advance(t, signal):
-                    break
-                phase = clock.phase
-                if phase.mode == "recover" and previous_mode != "recover":
-                    recoveries.append([t, None, None])  # the controller starts a new recovery too
-                elif phase.mode != "recover" and previous_mode == "recover":
-                    recoveries[-1][2] = t
-                previous_mode = phase.mode
-                if fly_on == "truth":
-                    commands = controller.update(t, phase.mode, truth.dcm, truth.body_rate, truth.airspeed, phase.stick)
-                else:
-                    commands = controller.update(t, phase.mode, estimator.dcm, sample.gyro, sample.airspeed, phase.stick)
-                controls[:] = commands
-                if recoveries and recoveries[-1][1] is None and controller.recovered_time is not None:
-                    recoveries[-1][1] = controller.recovered_time
-                plant.set_controls(*commands)
-                steps.set_phase(clock.index)
-            # record k, then sample up to the next tick (or the last step, recorded next time round)
-            stopped = steps.fly(k, min(k - k % controller_every + controller_every, max_steps - 1))
+            # the flight, in C, up to the next phase change or HAND_ON_ROWS rows further on
+            event = steps.run(min(steps.recorded + HAND_ON_ROWS, max_steps))
             recorder.count = steps.recorded
-            if shadow_bank is not None and recorder.count - published >= SHADOW_PUBLISH_ROWS:
+            if recoveries and recoveries[-1][1] is None and controller.recovered_time is not None:
+                recoveries[-1][1] = controller.recovered_time
+            if shadow_bank is not None and recorder.count - published >= HAND_ON_ROWS:
                 published = recorder.count
                 shadow_bank.publish(published)
             if telemetry is not None:
-                telemetry.update_rows(told, recorder.count, imu_dt, clock.phase.name)
+                telemetry.update_rows(told, recorder.count, imu_dt, scenario.phases[phase_index].name)
                 told = recorder.count
-            if progress is not None and recorder.count % 2000 < controller_every:
+            if progress is not None:
                 progress(recorder.count / max_steps)
-            if stopped is not None:
-                plant_status = stopped
-            elif recorder.count == max_steps:
+            if event is _Event.PHASE:
+                phase_index = steps.phase_index
+                phase_start_times.append(steps.step * imu_dt)
+                phase_started(steps.step * imu_dt)
+            elif event is _Event.PLANT:
+                plant_status = steps.plant_status
+            elif event is _Event.END or recorder.count == max_steps:
                 break
-            k = steps.sampled
         if plant_status is not PlantStatus.RUNNING:
             t = steps.step * imu_dt
             status, reason = plant_status.value, f"plant stopped at t = {t:.3f} s: {plant_status.value}"
@@ -471,9 +484,12 @@ def simulate(
         if status != Status.ERROR:
             status, reason = Status.ERROR, _error_reason(EstimatorError(shadow_bank.failure), shadow_bank.failed_row * imu_dt)
 
+    # a recovery still flown when the run ended ends there (at the tick the phases ran out, or the
+    # last row)
+    end_s = min(steps.step if steps is not None else 0, max_steps - 1) * imu_dt
     series = recorder.series()
     series["phase_names"] = np.array([phase.name for phase in scenario.phases])
-    series["phase_start_s"] = np.array(clock.start_times)
+    series["phase_start_s"] = np.array(phase_start_times)
     series["shadow_names"] = np.array(shadow_names, dtype=str)
     return RunResult(
         status=status,
@@ -483,6 +499,6 @@ def simulate(
         steps=recorder.count,
         series=series,
         shadow_names=shadow_names,
-        recoveries=[(command, recovered, k * imu_dt if end is None else end) for command, recovered, end in recoveries],
+        recoveries=[(command, recovered, end_s if end is None else end) for command, recovered, end in recoveries],
         true_gyro_scale=np.asarray(sensors.true_gyro_scale, dtype=float).copy(),
     )

@@ -57,6 +57,9 @@ _READ_PROPERTIES = (
     "attitude/phi-rad", "attitude/theta-rad", "attitude/psi-rad",
 )
 
+#: the surface-command properties set_controls writes: aileron, elevator, rudder
+_CONTROL_PROPERTIES = ("fcs/aileron-cmd-norm", "fcs/elevator-cmd-norm", "fcs/rudder-cmd-norm")
+
 #: the fastrot.plant.TRUTH_LAYOUT order that _read_truth writes
 _TRUTH_ORDER = ("dcm", "body_rate", "body_angular_accel", "specific_force", "velocity_ned", "position_ned",
                 "latitude", "longitude", "altitude", "height_agl", "airspeed", "alpha", "beta")
@@ -107,15 +110,17 @@ class JSBSimGlider(Plant):
     model's: x on the zero-lift line of its rolling dive, turned 2.5 deg nose-up from the wing chord
     (aircraft/fastrot_glider/README.md), so a zero-lift dive starts at pitch = flight path.
 
-    `native`: step JSBSim and read the truth from C (loop/jsbsim_plant.c), through the jsbsim
-    module's exported C++ members FGFDMExec::Run() and SGPropertyNode::getDoubleValue(), on the
-    C++ objects its Python objects hold. Their places are this wheel's (Cython's object layout,
+    `native`: step JSBSim, read the truth and (for the co-simulation loop) set the surface
+    commands from C (loop/jsbsim_plant.c), through the jsbsim module's exported C++ members
+    FGFDMExec::Run() and SGPropertyNode::getDoubleValue() and setDoubleValue(double), on the C++
+    objects its Python objects hold. Their places are this wheel's (Cython's object layout,
     checked on jsbsim 1.3.3), and are checked: the FGFDMExec's pointer is held twice (as FGJSBBase
     and as FGFDMExec), each property node's is the same in two Python objects of one node and
     different for each property, and the truth read from C must be the one read through the
     Python API, to the bit. None (default): natively where all that holds, else in Python; True:
     natively or a RuntimeError; False: in Python. After construction `native` is the C plant in
-    use, or None. The co-simulation loop steps a native plant itself (fastrot.cosim).
+    use, or None. The co-simulation loop steps a native plant and sets its controls itself
+    (fastrot.cosim).
     """
 
     def __init__(self, initial: dict | None = None, physics_rate_hz: float = 400.0,
@@ -206,8 +211,7 @@ class JSBSimGlider(Plant):
         # the order of _READ_PROPERTIES is the order of the values in _read_truth
         self._getters = [getter(name) for name in _READ_PROPERTIES]
         self._height_ft = getter("position/h-agl-ft")
-        self._control_nodes = [manager.get_node(f"fcs/{surface}-cmd-norm", False)
-                               for surface in ("aileron", "elevator", "rudder")]
+        self._control_nodes = [manager.get_node(name, False) for name in _CONTROL_PROPERTIES]
         if tuple(name for name, _, _ in TRUTH_LAYOUT) != _TRUTH_ORDER:
             raise RuntimeError("fastrot.plant.TRUTH_LAYOUT changed order; update JSBSimGlider._read_truth")
         # a glider without ballast or fuel: the mass is fixed after loading
@@ -224,15 +228,16 @@ class JSBSimGlider(Plant):
         `_native_refusal`."""
         refusal = _native_layout_refusal(self.fdm)
         if refusal is None:
-            nodes, refusal = _node_pointers(self.fdm.get_property_manager())
+            nodes, refusal = _node_pointers(self.fdm.get_property_manager(), _READ_PROPERTIES + _CONTROL_PROPERTIES)
         if refusal is not None:
             self._native_refusal = refusal
             return None
         library = _native_library()
         plant = _JSBSimPlant()
-        plant.run, plant.getDouble = library.jsbsim_run, library.jsbsim_get_double
+        plant.run, plant.getDouble, plant.setDouble = library.jsbsim_run, library.jsbsim_get_double, library.jsbsim_set_double
         plant.fdm = _held_pointer(self.fdm, _FDM_BASICSIZE, _FDM_POINTER_OFFSET)
-        plant.nodes[:] = nodes
+        plant.nodes[:] = nodes[:len(_READ_PROPERTIES)]
+        plant.controlNodes[:] = nodes[len(_READ_PROPERTIES):]
         plant.dt, plant.steps = self.dt, self._steps
         plant.startLatitude, plant.startLongitude = self._start_latitude, self._start_longitude
         plant.startAltitude = self._start_altitude
@@ -246,18 +251,21 @@ class JSBSimGlider(Plant):
             self._native_refusal = "the truth read from C is not the one read through the Python API"
             return None
         self._advance_native = library.fastrot_jsbsim_advance
+        self._set_controls_native = library.fastrot_jsbsim_set_controls
         self._native_pointer = ctypes.addressof(plant)
         self._truth_pointer = self.truth.values.ctypes.data
         return plant
 
     @property
-    def advance_arguments(self) -> tuple[int, int] | None:
-        """For a caller that advances the plant from C (fastrot.cosim): the addresses of
-        fastrot_jsbsim_advance and of the C plant, or None when the glider flies in Python. After
-        such calls, `advance` brings `status` and `truth.time` up to date."""
+    def native_arguments(self) -> tuple[int, int, int] | None:
+        """For a caller that advances the plant and sets its controls from C (fastrot.cosim): the
+        addresses of fastrot_jsbsim_advance, of fastrot_jsbsim_set_controls (for commands within
+        [-1, 1]) and of the C plant, or None when the glider flies in Python. After such calls,
+        `advance` brings `status` and `truth.time` up to date."""
         if self.native is None:
             return None
-        return ctypes.cast(self._advance_native, ctypes.c_void_p).value, self._native_pointer
+        return (*(ctypes.cast(function, ctypes.c_void_p).value
+                  for function in (self._advance_native, self._set_controls_native)), self._native_pointer)
 
     def _read_truth(self) -> None:
         raw = [get() for get in self._getters]
@@ -345,16 +353,19 @@ _FDM_BASICSIZE, _FDM_BASE_OFFSET, _FDM_POINTER_OFFSET = 40, 16, 24
 # FGPropertyNode: a virtual-table pointer (it has C-level methods), then `SGSharedPtr<SGPropertyNode>
 # thisptr`, whose one field is the node's address.
 _NODE_BASICSIZE, _NODE_POINTER_OFFSET = 32, 24
-# the Itanium-mangled names of the two C++ members loop/jsbsim_plant.c calls
+# the Itanium-mangled names of the three C++ members loop/jsbsim_plant.c calls
 _RUN_SYMBOL = "_ZN6JSBSim9FGFDMExec3RunEv"  # bool JSBSim::FGFDMExec::Run()
 _GET_DOUBLE_SYMBOL = "_ZNK14SGPropertyNode14getDoubleValueEv"  # double SGPropertyNode::getDoubleValue() const
+_SET_DOUBLE_SYMBOL = "_ZN14SGPropertyNode14setDoubleValueEd"  # bool SGPropertyNode::setDoubleValue(double)
+_SYMBOLS = (_RUN_SYMBOL, _GET_DOUBLE_SYMBOL, _SET_DOUBLE_SYMBOL)
 
 
 class _JSBSimPlant(ctypes.Structure):
     """loop/jsbsim_plant.c's JSBSimPlant, field by field (checked against its size when loaded)."""
 
-    _fields_ = [("run", ctypes.c_void_p), ("getDouble", ctypes.c_void_p), ("fdm", ctypes.c_void_p),
-                ("nodes", ctypes.c_void_p * len(_READ_PROPERTIES)), ("dt", ctypes.c_double),
+    _fields_ = [("run", ctypes.c_void_p), ("getDouble", ctypes.c_void_p), ("setDouble", ctypes.c_void_p),
+                ("fdm", ctypes.c_void_p), ("nodes", ctypes.c_void_p * len(_READ_PROPERTIES)),
+                ("controlNodes", ctypes.c_void_p * len(_CONTROL_PROPERTIES)), ("dt", ctypes.c_double),
                 ("steps", ctypes.c_int64), ("status", ctypes.c_int64),
                 ("startLatitude", ctypes.c_double), ("startLongitude", ctypes.c_double),
                 ("startAltitude", ctypes.c_double), ("radiusNorth", ctypes.c_double),
@@ -373,18 +384,18 @@ def _held_pointer(wrapper, basicsize: int, offset: int) -> int | None:
 def _native_layout_refusal(fdm) -> str | None:
     """Why JSBSim cannot be stepped from C through this module, or None."""
     module = ctypes.CDLL(jsbsim._jsbsim.__file__)
-    if not all(hasattr(module, symbol) for symbol in (_RUN_SYMBOL, _GET_DOUBLE_SYMBOL)):
-        return "the module does not export FGFDMExec::Run and SGPropertyNode::getDoubleValue"
+    if not all(hasattr(module, symbol) for symbol in _SYMBOLS):
+        return "the module does not export FGFDMExec::Run and SGPropertyNode::getDoubleValue and setDoubleValue"
     pointer = _held_pointer(fdm, _FDM_BASICSIZE, _FDM_POINTER_OFFSET)
     if not pointer or pointer != _held_pointer(fdm, _FDM_BASICSIZE, _FDM_BASE_OFFSET):
         return f"no FGFDMExec pointer where expected in {type(fdm).__name__}"
     return None
 
 
-def _node_pointers(manager) -> tuple[list[int] | None, str | None]:
-    """The SGPropertyNode addresses of _READ_PROPERTIES, or None and why they cannot be had."""
+def _node_pointers(manager, names) -> tuple[list[int] | None, str | None]:
+    """The SGPropertyNode addresses of the properties `names`, or None and why they cannot be had."""
     nodes = []
-    for name in _READ_PROPERTIES:
+    for name in names:
         first, second = manager.get_node(name, False), manager.get_node(name, False)
         pointer = _held_pointer(first, _NODE_BASICSIZE, _NODE_POINTER_OFFSET)
         if pointer is None or pointer != _held_pointer(second, _NODE_BASICSIZE, _NODE_POINTER_OFFSET):
@@ -397,8 +408,8 @@ def _node_pointers(manager) -> tuple[list[int] | None, str | None]:
 
 @functools.cache
 def _native_library():
-    """loop/jsbsim_plant.c, with the jsbsim module's two members (as `jsbsim_run` and
-    `jsbsim_get_double`)."""
+    """loop/jsbsim_plant.c, with the jsbsim module's three members (as `jsbsim_run`,
+    `jsbsim_get_double` and `jsbsim_set_double`)."""
     from fastrot.fmu import loop_library
 
     library = loop_library()
@@ -409,7 +420,9 @@ def _native_library():
     library.fastrot_jsbsim_read_truth.restype = None
     library.fastrot_jsbsim_advance.argtypes = (ctypes.c_void_p, ctypes.c_double, ctypes.c_void_p)
     library.fastrot_jsbsim_advance.restype = ctypes.c_int
+    library.fastrot_jsbsim_set_controls.argtypes = (ctypes.c_void_p, ctypes.c_void_p)
+    library.fastrot_jsbsim_set_controls.restype = None
     module = ctypes.CDLL(jsbsim._jsbsim.__file__)
-    library.jsbsim_run = ctypes.cast(getattr(module, _RUN_SYMBOL), ctypes.c_void_p).value
-    library.jsbsim_get_double = ctypes.cast(getattr(module, _GET_DOUBLE_SYMBOL), ctypes.c_void_p).value
+    library.jsbsim_run, library.jsbsim_get_double, library.jsbsim_set_double = (
+        ctypes.cast(getattr(module, symbol), ctypes.c_void_p).value for symbol in _SYMBOLS)
     return library

@@ -1,13 +1,13 @@
 /*
- * JSBSim stepped from C: the physics steps and the truth reads of fastrot.glider.JSBSimGlider,
- * without a trip through Python for each.
+ * JSBSim stepped from C: the physics steps, the truth reads and the surface commands of
+ * fastrot.glider.JSBSimGlider, without a trip through Python for each.
  *
  * The jsbsim wheel ships no headers, but its module exports JSBSim's C++ members, and its Python
- * objects hold the C++ pointers: fastrot/glider.py finds FGFDMExec::Run() and
- * SGPropertyNode::getDoubleValue() among the module's symbols, the FGFDMExec and the property nodes
- * in its Python objects, and checks the lot against the Python API before it flies on them
- * (JSBSimGlider says how). A non-static member function taking no argument is called, under the
- * Itanium C++ ABI of Linux and macOS, as a function of its object's address.
+ * objects hold the C++ pointers: fastrot/glider.py finds FGFDMExec::Run(),
+ * SGPropertyNode::getDoubleValue() and SGPropertyNode::setDoubleValue(double) among the module's
+ * symbols, the FGFDMExec and the property nodes in its Python objects, and checks the lot against
+ * the Python API before it flies on them (JSBSimGlider says how). A non-static member function is called, under the Itanium C++ ABI of
+ * Linux and macOS, as a function of its object's address followed by its arguments.
  *
  * The truth is fastrot.plant.Truth.values, in fastrot.plant.TRUTH_LAYOUT's order, evaluated with
  * the operations of JSBSimGlider._read_truth in the same order (tests/test_glider.py checks the two
@@ -22,6 +22,7 @@
 
 typedef bool (*RunFunction)(void *fdm);                  /* JSBSim::FGFDMExec::Run()             */
 typedef double (*GetDoubleFunction)(const void *node);  /* SGPropertyNode::getDoubleValue() const */
+typedef bool (*SetDoubleFunction)(void *node, double value); /* SGPropertyNode::setDoubleValue(double) */
 
 /* The properties read per truth, in JSBSimGlider's _READ_PROPERTIES order. */
 enum {
@@ -40,8 +41,10 @@ enum {
 typedef struct {
     RunFunction run;
     GetDoubleFunction getDouble;
+    SetDoubleFunction setDouble;
     void *fdm;
     const void *nodes[READ_COUNT];
+    void *controlNodes[3];  /* fcs/aileron-cmd-norm, fcs/elevator-cmd-norm, fcs/rudder-cmd-norm */
     double dt;            /* physics step, s */
     int64_t steps;        /* physics steps run */
     int64_t status;
@@ -102,4 +105,12 @@ EXPORT int fastrot_jsbsim_advance(JSBSimPlant *plant, double time, double *truth
     }
     fastrot_jsbsim_read_truth(plant, truth);
     return (int)plant->status;
+}
+
+/* JSBSimGlider.set_controls for commands already known to be within [-1, 1]: aileron, elevator
+ * (nose up positive; JSBSim's is nose down) and rudder. */
+EXPORT void fastrot_jsbsim_set_controls(JSBSimPlant *plant, const double commands[3]) {
+    plant->setDouble(plant->controlNodes[0], commands[0]);
+    plant->setDouble(plant->controlNodes[1], -commands[1]);
+    plant->setDouble(plant->controlNodes[2], commands[2]);
 }

@@ -146,16 +146,16 @@ def test_ground_impact_ends_the_run_with_its_data(tmp_path):
 
 @pytest.mark.parametrize("failure, status", [(RuntimeError("boom"), "error"), (KeyboardInterrupt(), "interrupted")])
 def test_exception_or_ctrl_c_still_writes_the_run(tmp_path, monkeypatch, failure, status):
-    from fastrot import controller
+    from fastrot import turntable
 
-    original = controller.Controller.update
+    original = turntable.Turntable.advance
 
-    def failing_update(self, time_s, *arguments):
+    def failing_advance(self, time_s):
         if time_s >= 2.0:
             raise failure
-        return original(self, time_s, *arguments)
+        return original(self, time_s)
 
-    monkeypatch.setattr(controller.Controller, "update", failing_update)
+    monkeypatch.setattr(turntable.Turntable, "advance", failing_advance)
     scenario = load_scenario(scenario_file(tmp_path, TURNTABLE))
     metrics = run_scenario(scenario, tmp_path / "out", show_progress=False)
     assert metrics["status"] == status
@@ -380,11 +380,61 @@ mode = "recover"
 """
 
 
+def _signal_values(series, signal: str) -> np.ndarray:
+    """A phase condition's signal at every recorded row, from the recorded truth."""
+    dcm = series["truth_dcm"]
+    values = {
+        "airspeed_mps": lambda: series["truth_airspeed"],
+        "altitude_m": lambda: series["truth_altitude"],
+        "height_agl_m": lambda: series["truth_height_agl"],
+        "body_rate_dps": lambda: np.degrees(np.linalg.norm(series["truth_body_rate"], axis=1)),
+        "roll_deg": lambda: np.degrees(np.arctan2(dcm[:, 2, 1], dcm[:, 2, 2])),
+        "pitch_deg": lambda: np.degrees(-np.arcsin(np.clip(dcm[:, 2, 0], -1.0, 1.0))),
+    }
+    return values[signal]()
+
+
+@pytest.mark.parametrize("signal", ["airspeed_mps", "altitude_m", "height_agl_m", "body_rate_dps", "roll_deg",
+                                    "pitch_deg"])
+def test_the_phase_clock_ends_a_phase_at_the_first_tick_its_condition_holds(tmp_path, signal):
+    """The roll phase, ending on `signal` passing halfway between its values at the phase's first
+    and last ticks: the next phase starts at the first controller tick (40 Hz) where the truth
+    sampled there passes it, as the run without the condition recorded it."""
+    scenario = load_scenario(scenario_file(tmp_path, GLIDE_AND_ROLL))
+    scenario.plant_config["initial"]["terrain_elevation_m"] = 120.0  # height above ground is not altitude
+    free = cosim.simulate(scenario, with_shadows=False).series
+    ticks = np.flatnonzero((free["phase_index"] == 1) & (np.arange(free["time"].size) % 5 == 0))
+    values = _signal_values(free, signal)[ticks]
+    threshold = 0.5 * (values[0] + values[-1])
+    rising = values[-1] > values[0]
+    scenario.phases[1].until_signal = signal
+    scenario.phases[1].until_above, scenario.phases[1].until_below = (threshold, None) if rising else (None, threshold)
+    ended = cosim.simulate(scenario, with_shadows=False)
+    passed = values > threshold if rising else values < threshold
+    expected_row = ticks[np.argmax(passed)]
+    assert 0 < np.argmax(passed) < ticks.size - 1  # the condition ends the phase before its time limit
+    assert np.flatnonzero(ended.series["phase_index"] == 2)[0] == expected_row
+    assert ended.series["phase_start_s"][2] == pytest.approx(expected_row / 200.0)
+
+
+def test_a_phase_ends_on_the_tick_after_the_controller_reports_the_recovery(tmp_path):
+    text = GLIDE_AND_ROLL.replace('mode = "recover"', 'mode = "recover"\nuntil = { signal = "recovered", above = 0.5 }')
+    text += '\n[[phases]]\nname = "glide_on"\nduration_s = 2.0\n'
+    result = cosim.simulate(load_scenario(scenario_file(tmp_path, text)), with_shadows=False)
+    command, recovered, end = result.recoveries[0]
+    assert recovered is not None and command < recovered < command + 5.0
+    # the controller reports it during its tick; the phase clock, which runs before it, sees it next tick
+    assert end == pytest.approx(recovered + 1.0 / 40.0)
+    assert result.series["phase_start_s"][3] == pytest.approx(end)
+    assert result.status == "completed" and result.series["time"][-1] == pytest.approx(end + 2.0, abs=0.01)
+
+
 @pytest.mark.parametrize("text", [GLIDE_AND_ROLL, GLIDER], ids=["glide_and_roll", "into_the_ground"])
 def test_the_c_steps_fly_the_glider_as_python_steps_do(tmp_path, monkeypatch, text):
-    """Between ticks the loop steps a native glider from C (loop/cosim_loop.c) and a Python-advanced
-    plant a step at a time: the same run either way, to the bit, through the sensors' noise-block
-    refills (every 2048 steps) and a ground impact."""
+    """The loop steps a native glider and sets its controls from C (loop/cosim_loop.c), and a
+    Python-advanced plant a step at a time with its controls set from Python: the same run either
+    way, to the bit, through the sensors' noise-block refills (every 2048 steps) and a ground
+    impact."""
     from fastrot import glider
 
     scenario = load_scenario(scenario_file(tmp_path, text))

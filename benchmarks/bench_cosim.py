@@ -84,7 +84,7 @@ def fly_cosim(scenario, shadows: bool, tlog: str | None, folder: Path, glider_in
     """(the run, whole call, flight) with wall seconds up to a complete tlog (Telemetry.close
     included): `tlog` None, "log process" (what `fastrot run` does) or "in process".
     `glider_in_python`: JSBSim stepped through its Python API, so that the loop steps the glider a
-    step at a time from Python as it does a turntable (as the loop did before loop/)."""
+    step at a time from Python as it does a turntable."""
     original_refusal = glider_module._native_layout_refusal
     if glider_in_python:
         glider_module._native_layout_refusal = lambda fdm: "stepped in Python for the benchmark"

@@ -495,15 +495,16 @@ from fastrot.scenario import load_scenario
 result = simulate(load_scenario({path!r}))
 print(result.status, result.steps)
 """
-# the C the loop runs (loop/, sensors/, fmu_src/fmi2_bank.c, the estimator FMU), as memcheck names it
-OUR_CODE = re.compile(r"libfastrot_|DcmEstimator|cosim_loop\.c|jsbsim_plant\.c|sensor_model\.c|fmi2_bank\.c|dcm_estimator\.c|model\.c")
+# the C the loop runs (loop/, sensors/, controller/, fmu_src/fmi2_bank.c, the estimator FMU), as memcheck names it
+OUR_CODE = re.compile(r"libfastrot_|DcmEstimator|cosim_loop\.c|jsbsim_plant\.c|sensor_model\.c|stabilization\.c|"
+                      r"fmi2_bank\.c|dcm_estimator\.c|model\.c")
 
 
 @pytest.mark.slow
 @pytest.mark.skipif(shutil.which("valgrind") is None, reason="valgrind is not installed")
 def test_the_loop_s_c_steps_are_clean_under_memcheck(tmp_path):
     """Memcheck watches a glider flight (2335 steps into the ground: noise refills, GPS fixes, a shadow
-    on its thread) through the loop's C steps (about 20 s). CPython and lxml have reports of their
+    on its thread, the controller's ticks) through the loop's C steps (about 20 s). CPython and lxml have reports of their
     own under memcheck; none may name our code."""
     path = scenario_file(tmp_path, GLIDE_AND_ROLL.replace('initial = { altitude_m = 300.0, airspeed_mps = 14.0 }',
                                                           'initial = { altitude_m = 300.0, airspeed_mps = 14.0 }\n'

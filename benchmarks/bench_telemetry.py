@@ -5,7 +5,9 @@ with two shadow estimators (AHRS2 and AHRS3 on), and reports the mean cost per s
 every batch they send, up to and including `close`), the cost of a call with nothing due, and the
 cost per message sent; best of three repetitions, since other work on the machine only ever adds
 time. A live sink (udpout to a closed local port, pacing off by a huge speed factor) is measured the
-same way; its "no listener" warning is expected.
+same way; its "no listener" warning is expected. Each is told of the steps one at a time
+(`Telemetry.update`), and as the co-simulation tells it, HAND_ON_ROWS rows at a time
+(`Telemetry.update_rows`).
 
     PYTHONPATH=. python benchmarks/bench_telemetry.py
 """
@@ -20,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from fastrot.cosim import HAND_ON_ROWS
 from fastrot.telemetry import ESTIMATE_ATTRIBUTES, Telemetry, TlogSink, open_live_sink
 
 IMU_RATE_HZ = 200.0
@@ -44,7 +47,7 @@ def recorded_columns(steps: int) -> dict[str, np.ndarray]:
         "truth_dcm": yaw_rotations(angles), "truth_body_rate": np.outer(ones, [0.0, 0.0, 8.7]),
         "truth_specific_force": np.outer(ones, [0.3, 0.1, -9.5]), "truth_velocity_ned": np.outer(ones, [40.0, 5.0, 20.0]),
         "truth_position_ned": np.outer(time_s, [40.0, 5.0, 20.0]), "truth_latitude": math.radians(47.4) * ones,
-        "truth_longitude": math.radians(8.5) * ones, "truth_altitude": 800.0 - 20.0 * time_s,
+        "time": time_s, "truth_longitude": math.radians(8.5) * ones, "truth_altitude": 800.0 - 20.0 * time_s,
         "sensor_gyro": np.outer(ones, [0.1, 0.2, 8.7]), "sensor_accel": np.outer(ones, [0.3, 0.1, -9.5]),
         "sensor_mag": np.outer(ones, [21.0, 1.5, 43.0]), "sensor_mag_count": np.arange(steps) // 50,
         "sensor_airspeed": 45.0 * ones, "sensor_gps_velocity": np.outer(ones, [40.1, 4.9, 20.2]),
@@ -85,28 +88,32 @@ class CountingSink:
         self.sink.close()
 
 
-def time_steps(telemetry: Telemetry, columns: dict, steps: int) -> tuple[float, list[float]]:
-    """Wall time of `steps` update calls and `close`, and the time of each call."""
+def time_steps(telemetry: Telemetry, columns: dict, steps: int, rows_per_call: int) -> tuple[float, list[float]]:
+    """Wall time of the update calls for `steps` steps and `close`, and the time of each call:
+    `update` for each step (rows_per_call 1), or `update_rows` for that many at a time."""
     clock = time.perf_counter
     per_call = []
     start = clock()
     telemetry.start(columns, SHADOWS)
-    for step in range(steps):
+    for first in range(0, steps, rows_per_call):
         before = clock()
-        telemetry.update(step / IMU_RATE_HZ, step, "roll")
+        if rows_per_call == 1:
+            telemetry.update(first / IMU_RATE_HZ, first, "roll")
+        else:
+            telemetry.update_rows(first, min(first + rows_per_call, steps), 1.0 / IMU_RATE_HZ, "roll")
         per_call.append(clock() - before)
     telemetry.close()
     return clock() - start, per_call
 
 
-def report(label: str, make_sink, repeats: int = 3) -> None:
+def report(label: str, make_sink, rows_per_call: int, repeats: int = 3) -> None:
     steps = int(SIM_TIME_S * IMU_RATE_HZ)
     columns = recorded_columns(steps)
-    time_steps(Telemetry([make_sink()]), columns, 400)  # warm-up: first-call setup, imports, caches
+    time_steps(Telemetry([make_sink()]), columns, 400, rows_per_call)  # warm-up: first-call setup, imports, caches
     means, quiet, per_message = [], [], []
     for _ in range(repeats):
         sink = CountingSink(make_sink())
-        total_s, per_call = time_steps(Telemetry([sink]), columns, steps)
+        total_s, per_call = time_steps(Telemetry([sink]), columns, steps, rows_per_call)
         per_call_us = np.array(per_call) * 1e6
         means.append(total_s * 1e6 / steps)
         quiet.append(np.median(per_call_us))  # most calls have nothing due
@@ -117,7 +124,8 @@ def report(label: str, make_sink, repeats: int = 3) -> None:
           f"{sink.sent / SIM_TIME_S:.0f} messages/s; best of {repeats} (all: {all_means} us)")
     share = 100 * means[best] / STEP_BUDGET_US
     print(f"  mean per step     {means[best]:8.2f} us = {share:.2f} % of a {STEP_BUDGET_US:.0f} us step")
-    print(f"  nothing due       {quiet[best]:8.2f} us (median call)")
+    if rows_per_call == 1:
+        print(f"  nothing due       {quiet[best]:8.2f} us (median call)")
     print(f"  per message sent  {per_message[best]:8.2f} us")
 
 
@@ -128,10 +136,12 @@ def closed_udp_port() -> int:
 
 
 def main() -> None:
-    with tempfile.TemporaryDirectory() as folder:
-        report("tlog, log-default rates", lambda: TlogSink(Path(folder) / "telemetry.tlog"))
     port = closed_udp_port()
-    report("live udpout, live-default rates, no pacing", lambda: open_live_sink(f"udpout:127.0.0.1:{port}", speed=1e9))
+    for rows_per_call, how in ((1, "a step per call"), (HAND_ON_ROWS, f"{HAND_ON_ROWS} rows per call, as the co-simulation")):
+        with tempfile.TemporaryDirectory() as folder:
+            report(f"tlog, log-default rates, {how}", lambda: TlogSink(Path(folder) / "telemetry.tlog"), rows_per_call)
+        report(f"live udpout, live-default rates, no pacing, {how}",
+               lambda: open_live_sink(f"udpout:127.0.0.1:{port}", speed=1e9), rows_per_call)
 
 
 if __name__ == "__main__":

@@ -191,11 +191,10 @@ class _Steps:
         for index, (source, table) in enumerate(copies):
             loop.copySources[index], loop.copyTables[index] = source.ctypes.data, table.ctypes.data
             loop.copyWidths[index] = source.size
-        none = math.nan
         self._phases = (_LoopPhase * len(phases))(*(
             _LoopPhase(phase.duration_s, tuple(phase.stick),
-                       none if phase.until_above is None else phase.until_above,
-                       none if phase.until_below is None else phase.until_below,
+                       math.nan if phase.until_above is None else phase.until_above,  # NaN: no condition
+                       math.nan if phase.until_below is None else phase.until_below,
                        MODES.index(phase.mode),
                        -1 if phase.until_signal is None else _LOOP_SIGNALS.index(phase.until_signal))
             for phase in phases))
@@ -392,18 +391,18 @@ def simulate(
     controls = np.zeros(3)
     phase_index, phase_start_times = 0, [0.0]
     recoveries: list[list] = []  # [command time, recovered time, end time] per entry into "recover"
-    modes_flown: list[str] = []
+    previous_mode = None
 
     def phase_started(time_s: float) -> None:
         """A new recovery where the phase that starts enters "recover" (the controller starts one
         too), the end of one where it leaves it."""
+        nonlocal previous_mode
         mode = scenario.phases[phase_index].mode
-        previous = modes_flown[-1] if modes_flown else None
-        if mode == "recover" and previous != "recover":
+        if mode == "recover" and previous_mode != "recover":
             recoveries.append([time_s, None, None])
-        elif mode != "recover" and previous == "recover":
+        elif mode != "recover" and previous_mode == "recover":
             recoveries[-1][2] = time_s
-        modes_flown.append(mode)
+        previous_mode = mode
 
     status, reason = Status.COMPLETED, "all phases flown"
     wall_start = time.perf_counter()
@@ -454,7 +453,7 @@ def simulate(
             if event is _Event.PHASE:
                 phase_index = steps.phase_index
                 phase_start_times.append(steps.step * imu_dt)
-                phase_started(steps.step * imu_dt)
+                phase_started(phase_start_times[-1])
             elif event is _Event.PLANT:
                 plant_status = steps.plant_status
             elif event is _Event.END or recorder.count == max_steps:

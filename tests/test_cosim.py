@@ -465,6 +465,23 @@ def test_a_refused_step_of_the_flown_estimator_ends_the_run_there(tmp_path, monk
     assert result.steps == 0
 
 
+def test_commands_that_are_not_finite_end_the_run_before_they_reach_the_plant(tmp_path, monkeypatch):
+    """An estimate gone NaN makes the controller's commands NaN: the run ends there, with a reason
+    naming them, instead of handing them to JSBSim."""
+    original = cosim._Steps.__init__
+    broken = np.full((3, 3), np.nan)
+
+    def nan_estimate(self, *arguments, **keywords):
+        original(self, *arguments, **keywords)
+        self._loop.controllerDcm = broken.ctypes.data
+
+    monkeypatch.setattr(cosim._Steps, "__init__", nan_estimate)
+    result = cosim.simulate(load_scenario(scenario_file(tmp_path, GLIDE_AND_ROLL)), with_shadows=False)
+    assert result.status == "error"
+    assert "commands are not finite" in result.reason and "t = 0.000 s" in result.reason
+    assert result.steps == 0
+
+
 @pytest.mark.parametrize("text", [TURNTABLE, GLIDER], ids=["turntable", "glider"])
 def test_the_c_steps_never_write_beyond_the_recorder(tmp_path, monkeypatch, text):
     original = cosim.Recorder.__init__

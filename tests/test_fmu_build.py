@@ -168,12 +168,18 @@ def test_table_defaults_equal_the_cores_defaults(tmp_path):
 def test_non_editable_install_builds_the_fmu_from_the_installed_package(tmp_path):
     """`pip install .` into a fresh virtual environment (the runtime dependencies come from this
     machine's site packages; pip fetches only the build backend), then `fastrot fmu build` and the
-    sensor model run far from the checkout: the C sources must have travelled inside the wheel."""
+    sensor model and the controller run far from the checkout: the C sources must have travelled inside
+    the wheel."""
     environment = tmp_path / "venv"
     subprocess.run([sys.executable, "-m", "venv", "--system-site-packages", str(environment)], check=True)
     python = environment / "bin" / "python"
+    # from a copy without the checkout's build/ folder: setuptools packs whatever an earlier install left
+    # there, which hid a C source missing from the package list
+    source = tmp_path / "source"
+    shutil.copytree(REPOSITORY, source, ignore=shutil.ignore_patterns(
+        ".git", "build", "runs", "*.egg-info", "__pycache__", ".*_cache", ".benchmarks"))
     subprocess.run([str(python), "-m", "pip", "install", "--no-deps", "--quiet",
-                    str(REPOSITORY)], check=True, cwd=tmp_path, timeout=600)
+                    str(source)], check=True, cwd=tmp_path, timeout=600)
     located = subprocess.run([str(python), "-c", "import fastrot.fmu as f; print(f._source_directories()[0])"],
                              capture_output=True, text=True, cwd=tmp_path, check=True).stdout.strip()
     assert str(environment) in located and "csrc" in located
@@ -190,3 +196,9 @@ def test_non_editable_install_builds_the_fmu_from_the_installed_package(tmp_path
                              capture_output=True, text=True, cwd=tmp_path, env=env, timeout=300)
     assert sampled.returncode == 0, sampled.stderr
     assert float(sampled.stdout) == -9.80665  # an ideal chip reads the truth
+    # and so did the controller's (controller/ is not beside fastrot/ either)
+    commanded = subprocess.run([str(python), "-c", "import numpy as np; from fastrot.controller import Controller; "
+                                "print(Controller().update(0.0, 'manual', np.eye(3), np.zeros(3), 20.0, (2.0, -0.5, 0.0)))"],
+                               capture_output=True, text=True, cwd=tmp_path, env=env, timeout=300)
+    assert commanded.returncode == 0, commanded.stderr
+    assert commanded.stdout.strip() == "(1.0, -0.5, 0.0)"  # the stick, clipped to the surfaces' range

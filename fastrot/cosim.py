@@ -199,6 +199,8 @@ class _Steps:
                        -1 if phase.until_signal is None else _LOOP_SIGNALS.index(phase.until_signal))
             for phase in phases))
         loop.phases, loop.phaseCount = ctypes.addressof(self._phases), len(phases)
+        if controller_every < 1:  # the C loop divides by it
+            raise ValueError(f"the controller ticks every {controller_every} IMU steps; it must be at least 1")
         loop.controllerEvery = controller_every
         loop.phaseIndex, loop.phaseStart = 0, 0.0
         loop.advancedStep = loop.sampledStep = self.step = sampled  # the steps up to `sampled` are sampled already

@@ -24,8 +24,9 @@
  *      accelerometer's down vectors scatter, at a rate that rises with the gain boost up to
  *      critical damping (fastrot's addition, gyroCalibrationBoost); only the feedback's part
  *      along the rotation axis is read, and spread over the axes as a least-squares step that
- *      remembers which combinations of gains earlier rotations measured (fastrot's addition,
- *      gyroCalibrationAxial; calibrate_gains);
+ *      remembers which combinations of gains earlier rotations measured, and averages once a
+ *      combination has been measured long enough (fastrot's addition, gyroCalibrationAxial;
+ *      calibrate_gains);
  *   8. rotation update R <- R U(theta), theta = (Omega + omega_P + omega_I) h (Eq. 8 / Eq. 9 /
  *      exact), then renormalisation; the gyro part of theta carries the rate's trend over the
  *      step (see gyro_angle);
@@ -112,6 +113,14 @@
  * Measured: three_axis passes on seeds 15, 0-4 with 2, 3 and 5 % (spin yaw within 0.028, 0.015,
  * 0.026 %); with no C at all (gyroGainLimit for every axis) two of the six fail. */
 #define MIN_GATED_GAIN_ERROR 0.03
+/* How long the gyro calibration measures a combination of gain errors at its full rate before it
+ * averages (calibrate_gains), in units of its loop's time constant 2 / K: by x = 8 the envelope
+ * (1 + x) e^-x of the loop's response has brought the largest error it takes (gyroGainLimit, 10 %)
+ * down to 0.03 %, the wander the full rate itself leaves (three_axis's settled spin: a . delta
+ * 0.037 % RMS, seeds 0-8 and 15). Measured there (spin yaw gain, seeds 0-8 and 15, at most): 6
+ * 0.078 %, 7 0.036 %, 8 0.054 %, 9 0.081 %; 5 averaged before the spin's entry had settled (0.151 %),
+ * 10 and 12 too late (0.096 and 0.113 %); without it 0.149 %. */
+#define SETTLED_DECAY 8.0
 
 /* ------------------------------------------------------------------------------------------ */
 /* Small vector helpers on double[3].                                                          */
@@ -867,9 +876,37 @@ static double calibration_rate(const DcmParams *p, double boost) {
  * are therefore taken as zero: seed_final_test's roll and pitch gains stay at +2.0 and -1.5 % (never
  * excited), while the correlations in C still carry a roll onto the yaw gain (three_axis flown spin
  * first ends -0.01, -0.04, +0.04 % off).
+ * At a constant rate r the step keeps reading the references' slow errors as gain error: theta is
+ * the error about n as the references see it, and a reference error epsilon about n that moves
+ * (the loop follows it) puts -epsilon' / |Omega| into y; the gain error answers with
+ * r K s / (s^2 + K s + r K) epsilon / |Omega|, r epsilon / |Omega| across the band from sqrt(r K) to
+ * K, however long the rotation lasts. In three_axis's settled spin (n vertical, its heading the
+ * magnetometer's) epsilon is the unlevelled magnetometer's heading error, tan(dip) = 2.0 times the
+ * estimate's tilt error about magnetic north, and that tilt is the GPS reference's: its 0.05 m/s of
+ * velocity noise over the 0.5 s window, 0.77 deg a fix, left the tilt 0.32 deg off (RMS of 1.5 s
+ * means, seed 6; 0.015 deg without that noise) and the heading up to 1.1 deg, and a . delta wandered by 0.037 % RMS over the spin's last 15 s (seeds 0-8
+ * and 15; 0.018 % with the GPS's velocity noise off, 0.010 % with the magnetometer's noise off
+ * too, 0.009 % with every noise off; the gyro's and the accelerometer's noise and bias walks
+ * changed nothing), so that the yaw gain ended the spin 0.149 % off on seed 6 (0.103 % on 8). Once a
+ * has been measured long enough for the loop's transient to have died out, the step therefore
+ * averages instead: C's downdate along a runs at r, a^T C a = e^(-r t) after t of measurement, and
+ * the loop's envelope decays at K / 2 whenever r >= K / 4 (always: calibration_rate), so that after
+ * SETTLED_DECAY loop time constants a^T C a = settled = e^(-2 SETTLED_DECAY r / K). Below it the
+ * rate is r a^T C a / settled, with C downdated at that rate too: (a^T C a)' = -r (a^T C a)^2 /
+ * settled, a rate of 1 / (t - t_settled + 1 / r), an average of y over the time since (least
+ * squares for a constant), whose error from a bounded epsilon falls as 1 / t. A direction not
+ * measured yet (a^T C a large) is learnt at the full rate, and so is one C has relaxed again.
+ * Measured: three_axis's yaw gain ends the spin within 0.054 % (seeds 0-8 and 15, 0.069 % on seeds
+ * 9-14 and 16-20, against 0.149 and 0.130 %), a . delta wanders by 0.024 % RMS instead of 0.037 %,
+ * and the roll gain ends the roll within 0.035 % instead of 0.061 %; in the loops (r = 1 / tau =
+ * 0.2/s against K / 4 = 0.055/s) settled is e^-14.5 and nothing changes; the flagship's roll gain
+ * stays within 0.1 % from 8.3 s of rotation on instead of 23.2 s (its wander had left the band
+ * again). Without the loop's time constant (settled = e^-4 whatever r / K) the loops' pitch gain,
+ * still settling from its overshoot, ended 0.12 % off (seed 5).
  * (fastrot's addition, not in the seed or MatrixPilot; found and measured by a helper.) */
 static void calibrate_gains(DcmState *state, const DcmParams *p, const double omega_gyro[3],
-                            double spin_rate, const double feedback[3], double rh, int trusted) {
+                            double spin_rate, const double feedback[3], double rh, double settled,
+                            int trusted) {
     double a[3], Ca[3];
     double along = 0.0;
     double largest = 0.0; /* the largest |a . delta| the gains can still be off by */
@@ -911,6 +948,9 @@ static void calibrate_gains(DcmState *state, const DcmParams *p, const double om
         if (a[i] < MIN_GAIN_EXCITATION) a[i] = 0.0;
     times(state->gainCovariance, a, Ca);
     const double aCa = dot3(a, Ca); /* > 0: C is positive definite, and some a_i >= 1/3 */
+    /* Once a has been measured long enough (a^T C a below `settled`, see the comment above), the
+     * step and C's downdate both slow in proportion to a^T C a: an average of y over the time since. */
+    if (trusted && aCa < settled) rh *= aCa / settled;
     for (int i = 0; i < 3; ++i) {
         state->gyroGain[i] = clamp(state->gyroGain[i] + rh * Ca[i] * y / aCa, 1.0 - p->gyroGainLimit,
                                    1.0 + p->gyroGainLimit);
@@ -1077,11 +1117,16 @@ DcmStatus dcm_step(DcmState *state, const DcmParams *p, const DcmInputs *in, dou
         const int magnetometer_only = state->accelScattered && !gps_reference;
         double feedback[3];
         for (int i = 0; i < 3; ++i) feedback[i] = magnetometer_only ? boost * p->kpYaw * e_yaw[i] : omega_P[i];
-        const double rh = calibration_rate(p, boost) * h;
+        const double rate = calibration_rate(p, boost);
+        /* a^T C a once a has been measured for SETTLED_DECAY of the loop's time constants 2 / K
+         * (calibrate_gains): C's downdate along a runs at the calibration rate. */
+        const double loop_gain = boost * fmin(p->kpRollPitch, p->kpYaw);
+        const double settled = loop_gain > 0.0 ? exp(-2.0 * SETTLED_DECAY * rate / loop_gain) : 0.0;
         if (p->gyroCalibrationAxial) {
-            calibrate_gains(state, p, omega_gyro, spin_rate, feedback, rh, !magnetometer_only);
+            calibrate_gains(state, p, omega_gyro, spin_rate, feedback, rate * h, settled,
+                            !magnetometer_only);
         } else {
-            calibrate_gains_per_axis(state, p, omega_gyro, spin_rate, feedback, rh);
+            calibrate_gains_per_axis(state, p, omega_gyro, spin_rate, feedback, rate * h);
         }
     }
 

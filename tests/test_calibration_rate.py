@@ -89,3 +89,38 @@ def test_below_the_crossover_the_rate_stays_one_over_tau():
 def test_the_switch_is_checked():
     with pytest.raises(ParameterError, match="gyroCalibrationBoost"):
         Estimator({"gyroCalibrationBoost": 2})
+
+
+def wandering_heading_gain_error_pct(wander_deg: float, duration: float = 60.0):
+    """(time, yaw gain error in %) at 250 deg/s about the vertical (board level, yaw gyro +4 %, the
+    estimator's defaults: K = 5 x 0.15, r = K / 4) with the magnetometer's heading off by
+    wander_deg sin(2 pi t / 8 s): a slow reference error about the rotation axis, as the GPS
+    reference's tilt noise gives the unlevelled magnetometer in three_axis's spin."""
+    scale_error = 0.04
+    stream = steady_spin(math.radians(250.0), duration, 200.0, tilt=0.0, gyro_scale_error=(0.0, 0.0, scale_error))
+    samples = stream.samples.copy()
+    wander = math.radians(wander_deg) * np.sin(2.0 * math.pi * stream.mag_count * 0.25 / 8.0)
+    c, s = np.cos(wander), np.sin(wander)
+    north, east = samples[:, 6].copy(), samples[:, 7].copy()
+    samples[:, 6], samples[:, 7] = c * north + s * east, -s * north + c * east  # turned about body z
+    with Estimator({}) as estimator:
+        result = estimator.run(samples, stream.mag_count, stream.h)
+    return stream.time + stream.h, 100.0 * (result["gyro_gain"][:, 2] * (1.0 + scale_error) - 1.0)
+
+
+def test_once_settled_the_calibration_averages_a_wandering_reference_out():
+    """At a constant r the gain error answers a reference error epsilon about n with
+    r K s / (s^2 + K s + r K) epsilon / |Omega|: for 1 deg at 8 s, +/-0.063 %, however long the
+    rotation lasts (measured before the change: 0.137 % peak to peak over 28-44 s and over 44-60 s).
+    Once the direction is measured long enough the rate falls like an average's, 1 / t: 0.044 and
+    0.023 %. The convergence from 4 % is as fast as before (within 0.1 % from 13.4 s with the
+    wander, 14.2 s without, both before and after)."""
+    time, error = wandering_heading_gain_error_pct(1.0)
+    late = time >= 44.0
+    assert np.ptp(error[late]) < 0.05
+    middle = (time >= 28.0) & (time < 44.0)
+    assert np.ptp(error[late]) < 0.7 * np.ptp(error[middle])  # and it keeps falling
+    assert time_within(time, error, 0.1) < 14.0
+    time, error = wandering_heading_gain_error_pct(0.0)
+    assert time_within(time, error, 0.1) < 14.5
+    assert abs(error[-1]) < 0.01

@@ -54,18 +54,15 @@ def test_flagship_meets_its_thresholds_on_other_seeds(seed, tmp_path):
 
 
 # three_axis's per-phase targets on other draws of the sensors' noise and bias walks (slow: 5 s a
-# flight). Seeds 6 and 8 miss the spin's yaw target: there the combination the spin measures, a . delta,
-# itself ends +0.06 and +0.07 % off (within its own 0.1 %), and with the roll gain pinned the yaw gain
-# takes it divided by a_z = 0.54 (0.149 and 0.103 %).
-THREE_AXIS_SPIN_SHORT = {6: "yaw gain 0.149 % off after the spin (a . delta +0.060 %)",
-                         8: "yaw gain 0.103 % off after the spin (a . delta +0.071 %)"}
+# flight). Seeds 6 and 8 missed the spin's yaw target while Eq. 7 integrated at a constant rate: the
+# GPS reference's velocity noise, read through the unlevelled magnetometer's heading, made a . delta
+# wander by 0.037 % RMS, and it ended +0.06 and +0.07 % off, which the yaw gain takes divided by
+# a_z = 0.54 (0.149 and 0.103 %). Averaging once a direction is measured long enough (calibrate_gains,
+# SETTLED_DECAY): within 0.054 % on seeds 0-8.
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("seed", [
-    pytest.param(seed, marks=[pytest.mark.xfail(reason=THREE_AXIS_SPIN_SHORT[seed], strict=True)]
-                 if seed in THREE_AXIS_SPIN_SHORT else [])
-    for seed in range(9)])
+@pytest.mark.parametrize("seed", range(9))
 def test_three_axis_meets_its_thresholds_on_other_seeds(seed, tmp_path):
     scenario = load_scenario(Path(__file__).resolve().parent.parent / "scenarios" / "three_axis.toml", seed=seed)
     assert_meets_thresholds(run_scenario(scenario, tmp_path / scenario.name, show_progress=False, report=False))

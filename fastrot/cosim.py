@@ -319,7 +319,8 @@ def build_plant(scenario: Scenario) -> Plant:
     if scenario.plant == "glider":
         from fastrot.glider import JSBSimGlider
 
-        return JSBSimGlider(physics_rate_hz=scenario.physics_rate_hz, **config)
+        # the scenario seed also seeds JSBSim's turbulence
+        return JSBSimGlider(physics_rate_hz=scenario.physics_rate_hz, seed=scenario.seed, **config)
     from fastrot.turntable import Turntable
 
     return Turntable(**config)

@@ -25,6 +25,7 @@ import numpy as np
 from fastrot.plant import TRUTH_LAYOUT, TRUTH_SIZE, Plant, PlantStatus
 
 FEET = 0.3048  # m
+KNOT = 1852.0 / 3600.0  # m/s
 
 # JSBSim's integrator codes (FGPropagate::eIntegrateType)
 ADAMS_BASHFORTH_2 = 3
@@ -34,9 +35,9 @@ BUSS_2 = 7
 INITIAL_DEFAULTS = {
     "altitude_m": 300.0,  # above mean sea level
     "terrain_elevation_m": 0.0,  # above mean sea level
-    "airspeed_mps": 12.0,  # true airspeed (still air)
-    "heading_deg": 0.0,  # nose heading and ground track, from north
-    "flight_path_deg": -3.0,  # climb angle of the velocity vector, negative = descending
+    "airspeed_mps": 12.0,  # true airspeed, relative to the air
+    "heading_deg": 0.0,  # nose heading and air-relative track, from north (the ground track in calm air)
+    "flight_path_deg": -3.0,  # climb angle of the air-relative velocity, negative = descending
     "pitch_deg": 0.0,  # nose pitch; pitch - flight path is the angle of attack when wings are level
     "roll_deg": 0.0,
     "roll_rate_dps": 0.0,  # body rates relative to the earth
@@ -45,6 +46,20 @@ INITIAL_DEFAULTS = {
     "latitude_deg": 47.0,
     "longitude_deg": 8.0,
 }
+
+#: `wind` keys and their defaults: the steady wind, blowing FROM `from_deg` (true, clockwise from
+#: north) at `speed_mps` horizontally; `down_mps` is its downward component (negative: rising air)
+WIND_DEFAULTS = {"speed_mps": 0.0, "from_deg": 0.0, "down_mps": 0.0}
+
+#: `turbulence` models: JSBSim's atmosphere/turb-type numbers (FGWinds::tType: ttNone 0, ttMilspec 3,
+#: ttTustin 4; both of the latter the Dryden spectrum of MIL-F-8785C, discretised two ways)
+TURBULENCE_MODELS = {"none": 0, "milspec": 3, "tustin": 4}
+#: MIL-F-8785C's named intensities: the probability-of-exceedance curve of its Fig. 7 that JSBSim's
+#: atmosphere/turbulence/milspec/severity indexes (1-7: 2e-1, 1e-1, 1e-2, 1e-3, 1e-4, 1e-5, 1e-6),
+#: and the wind at 20 ft that sets the low-altitude intensity (15, 30, 45 kt), both as JSBSim's
+#: FGWinds.h tables them for light, moderate and severe turbulence
+TURBULENCE_SEVERITIES = {"light": (3, 15.0 * KNOT), "moderate": (4, 30.0 * KNOT), "severe": (6, 45.0 * KNOT)}
+TURBULENCE_KEYS = ("model", "severity", "wind_at_20ft_mps")
 
 #: what _read_truth reads, in its order
 _READ_PROPERTIES = (
@@ -110,6 +125,21 @@ class JSBSimGlider(Plant):
     model's: x on the zero-lift line of its rolling dive, turned 2.5 deg nose-up from the wing chord
     (aircraft/fastrot_glider/README.md), so a zero-lift dive starts at pitch = flight path.
 
+    `wind` (JSBSim's steady wind; keys WIND_DEFAULTS): `speed_mps` (>= 0, horizontal), `from_deg`
+    (the true heading it blows from: 270 is a westerly, blowing east), `down_mps` (downward
+    component). The initial airspeed, heading and flight path are then the air-relative velocity's,
+    so the glider starts trimmed in the moving air mass and its ground velocity is that plus the
+    wind. `turbulence` (JSBSim's FGWinds): `model` "milspec" (default) | "tustin" | "none";
+    `severity` "light" | "moderate" | "severe", or MIL-F-8785C's probability-of-exceedance index
+    1-7 (TURBULENCE_SEVERITIES); `wind_at_20ft_mps`, by default that of the named intensity (15, 30,
+    45 kt), needed for the indices 1, 2, 5 and 7. JSBSim takes the intensity from the index above
+    2000 ft and from the wind at 20 ft below 1000 ft (blending in between), on its altitude above
+    sea level; the gusts are along the steady wind's direction (north in still air), and include
+    rotary gusts (p, q, r) that the model's damping sees. Calm (neither key) leaves JSBSim's
+    atmosphere untouched. `seed` seeds JSBSim's turbulence generator (atmosphere/randomseed, which
+    takes an int: `seed` modulo 2**31), so the same seed flies the same gusts to the bit, on the
+    same build (the normal deviates come from the C++ library's std::normal_distribution).
+
     `native`: step JSBSim, read the truth and (for the co-simulation loop) set the surface
     commands from C (loop/jsbsim_plant.c), through the jsbsim module's exported C++ members
     FGFDMExec::Run() and SGPropertyNode::getDoubleValue() and setDoubleValue(double), on the C++
@@ -124,8 +154,15 @@ class JSBSimGlider(Plant):
     """
 
     def __init__(self, initial: dict | None = None, physics_rate_hz: float = 400.0,
-                 aircraft: str = "fastrot_glider", native: bool | None = None) -> None:
+                 aircraft: str = "fastrot_glider", native: bool | None = None, wind: dict | None = None,
+                 turbulence: dict | None = None, seed: int = 0) -> None:
         super().__init__()
+        #: the steady wind NED (m/s), None in still air; the turbulence as JSBSim's (turb-type,
+        #: severity index, wind at 20 ft m/s), None when not set
+        self.wind_ned = _parse_wind(wind)
+        self.turbulence = _parse_turbulence(turbulence)
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+            raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
         state = dict(INITIAL_DEFAULTS)
         for key, value in (initial or {}).items():
             if key not in INITIAL_DEFAULTS:
@@ -155,6 +192,7 @@ class JSBSimGlider(Plant):
         self._set_initial_conditions(state)
         if not self.fdm.run_ic():
             raise RuntimeError("JSBSim rejected the initial conditions")
+        self._set_atmosphere(int(seed) % 2**31)
         self._steps = 0
         self._bind_properties()
         self._start_latitude = self.fdm["position/lat-geod-rad"]
@@ -178,6 +216,18 @@ class JSBSimGlider(Plant):
         velocity_ned = speed * np.array([math.cos(path) * math.cos(heading),
                                          math.cos(path) * math.sin(heading),
                                          -math.sin(path)])
+        if self.wind_ned is not None:
+            # the ground velocity: the air-relative one carried by the wind
+            velocity_ned = velocity_ned + self.wind_ned
+            # run_ic hands JSBSim's atmosphere the initial condition's wind (and resets it there),
+            # which ic/u-fps ... keep while they set the ground velocity: set it first, so that
+            # run_ic's derivatives (which the first Adams-Bashforth step uses) are the windy ones.
+            # Its horizontal part only (the initial condition has no vertical setter); the
+            # vertical part is JSBSim's gust-down, which run_ic leaves alone.
+            north, east, down = self.wind_ned
+            fdm["ic/vw-mag-fps"] = math.hypot(north, east) / FEET
+            fdm["ic/vw-dir-deg"] = math.degrees(math.atan2(east, north))  # the way it blows
+            fdm["atmosphere/gust-down-fps"] = down / FEET
         velocity_body = np.reshape(rotation_ned_from_body(roll, pitch, heading), (3, 3)).T @ velocity_ned
         fdm["ic/lat-geod-deg"] = state["latitude_deg"]
         fdm["ic/long-gc-deg"] = state["longitude_deg"]
@@ -192,6 +242,28 @@ class JSBSimGlider(Plant):
         fdm["ic/p-rad_sec"] = math.radians(state["roll_rate_dps"])
         fdm["ic/q-rad_sec"] = math.radians(state["pitch_rate_dps"])
         fdm["ic/r-rad_sec"] = math.radians(state["yaw_rate_dps"])
+
+    def _set_atmosphere(self, random_seed: int) -> None:
+        """The wind exactly as configured (the initial condition's carries its rounding), and the
+        turbulence, after run_ic: its zero time step would make the Tustin filters' coefficients
+        infinite. Nothing in calm air, so that a calm flight is the one JSBSim flies by default."""
+        fdm = self.fdm
+        if self.wind_ned is not None:
+            north, east, down = self.wind_ned
+            if north or east:
+                # the turbulence's axes follow psiw, which JSBSim updates only while the north
+                # component is nonzero; setting it rewrites the wind from its magnitude, so first
+                fdm["atmosphere/psiw-rad"] = math.atan2(east, north) % (2.0 * math.pi)
+            fdm["atmosphere/wind-north-fps"] = north / FEET
+            fdm["atmosphere/wind-east-fps"] = east / FEET
+            fdm["atmosphere/wind-down-fps"] = 0.0
+            fdm["atmosphere/gust-down-fps"] = down / FEET
+        if self.turbulence is not None:
+            turb_type, severity, wind_at_20ft = self.turbulence
+            fdm["atmosphere/randomseed"] = random_seed  # the winds' own generator, from this seed
+            fdm["atmosphere/turbulence/milspec/severity"] = severity
+            fdm["atmosphere/turbulence/milspec/windspeed_at_20ft_AGL-fps"] = wind_at_20ft / FEET
+            fdm["atmosphere/turb-type"] = turb_type
 
     def _bind_properties(self) -> None:
         """Look every property node up once, and the unit conversions of the truth buffer.
@@ -333,6 +405,76 @@ class JSBSimGlider(Plant):
         self._control_nodes[0].set_double_value(aileron)
         self._control_nodes[1].set_double_value(-elevator)
         self._control_nodes[2].set_double_value(rudder)
+
+
+def _finite_number(value, key: str) -> float:
+    if isinstance(value, bool) or not (isinstance(value, (int, float)) and math.isfinite(value)):
+        raise ValueError(f"{key} must be a finite number, got {value!r}")
+    return float(value)
+
+
+def _parse_wind(wind: dict | None) -> np.ndarray | None:
+    """The `wind` table as the wind's NED velocity (m/s), or None for still air."""
+    if wind is None:
+        return None
+    if not isinstance(wind, dict):
+        raise ValueError(f"wind must be a table of {', '.join(WIND_DEFAULTS)}, got {wind!r}")
+    values = dict(WIND_DEFAULTS)
+    for key, value in wind.items():
+        if key not in WIND_DEFAULTS:
+            raise ValueError(f"unknown key wind.{key}; known: {', '.join(WIND_DEFAULTS)}")
+        values[key] = _finite_number(value, f"wind.{key}")
+    if values["speed_mps"] < 0:
+        raise ValueError(f"wind.speed_mps must be >= 0 (from_deg gives the direction), got {values['speed_mps']}")
+    if values["speed_mps"] == 0 and values["down_mps"] == 0:
+        return None
+    # blowing from `from_deg` is moving towards the opposite heading
+    towards = math.radians(values["from_deg"])
+    speed = values["speed_mps"]
+    return np.array([-speed * math.cos(towards), -speed * math.sin(towards), values["down_mps"]])
+
+
+def _parse_turbulence(turbulence: dict | None) -> tuple[int, int, float] | None:
+    """The `turbulence` table as JSBSim's (turb-type, severity index, wind at 20 ft m/s), or None."""
+    if turbulence is None:
+        return None
+    if not isinstance(turbulence, dict):
+        raise ValueError(f"turbulence must be a table of {', '.join(TURBULENCE_KEYS)}, got {turbulence!r}")
+    for key in turbulence:
+        if key not in TURBULENCE_KEYS:
+            raise ValueError(f"unknown key turbulence.{key}; known: {', '.join(TURBULENCE_KEYS)}")
+    model = turbulence.get("model", "milspec")
+    if model not in TURBULENCE_MODELS:
+        raise ValueError(f"turbulence.model must be one of {', '.join(TURBULENCE_MODELS)}, got {model!r}")
+    severity = turbulence.get("severity")
+    wind_at_20ft = None
+    if "wind_at_20ft_mps" in turbulence:
+        wind_at_20ft = _finite_number(turbulence["wind_at_20ft_mps"], "turbulence.wind_at_20ft_mps")
+        if wind_at_20ft < 0:
+            raise ValueError(f"turbulence.wind_at_20ft_mps must be >= 0, got {wind_at_20ft}")
+    if severity is None:
+        if model == "none":
+            return TURBULENCE_MODELS["none"], 0, 0.0
+        raise ValueError(f"turbulence.severity is needed for model {model!r}: "
+                         f"{', '.join(TURBULENCE_SEVERITIES)} or an index 1-7")
+    named = {index: speed for index, speed in TURBULENCE_SEVERITIES.values()}
+    if isinstance(severity, str):
+        if severity not in TURBULENCE_SEVERITIES:
+            raise ValueError(f"turbulence.severity must be one of {', '.join(TURBULENCE_SEVERITIES)} "
+                             f"or an index 1-7, got {severity!r}")
+        index = TURBULENCE_SEVERITIES[severity][0]
+    elif (not isinstance(severity, bool) and isinstance(severity, (int, float))
+          and float(severity).is_integer() and 1 <= severity <= 7):
+        index = int(severity)
+    else:
+        raise ValueError(f"turbulence.severity must be one of {', '.join(TURBULENCE_SEVERITIES)} "
+                         f"or an index 1-7, got {severity!r}")
+    if wind_at_20ft is None:
+        if index not in named:
+            raise ValueError(f"turbulence.wind_at_20ft_mps is needed for severity index {index} "
+                             "(MIL-F-8785C gives it for light 3, moderate 4 and severe 6 only)")
+        wind_at_20ft = named[index]
+    return TURBULENCE_MODELS[model], index, wind_at_20ft
 
 
 def _wgs84_radii(latitude: float) -> tuple[float, float]:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import signal
 import sys
+from pathlib import Path
 
 from fastrot import __version__
 from fastrot.scenario import ScenarioError
@@ -86,6 +87,61 @@ def _replay(arguments: argparse.Namespace) -> int:
     return 0
 
 
+def _campaign(arguments: argparse.Namespace) -> int:
+    from fastrot.campaign import load_campaign, run_campaign, summarise, write_summary
+    from fastrot.runner import UsageError
+
+    signal.signal(signal.SIGTERM, _interrupt)
+    campaign = load_campaign(arguments.scenario)
+    runs = arguments.runs or campaign.runs
+    if not runs or runs < 1:
+        raise UsageError(f"{arguments.scenario}: how many runs? give --runs N (the file sets no campaign.runs)")
+    out_dir = Path(arguments.out or f"runs/campaigns/{campaign.name}")
+    outcome = run_campaign(campaign, out_dir, runs, scheduler=arguments.scheduler, workers=arguments.workers,
+                           keep=arguments.keep, dashboard=arguments.dashboard_address)
+    if not outcome.rows:
+        print(f"fastrot: {campaign.name}: no run finished ({outcome.reason})", file=sys.stderr)
+        return 130 if outcome.status == "interrupted" else 1
+    summary = summarise(outcome.rows.values(), campaign)
+    write_summary(out_dir, campaign, summary, outcome)
+    print(campaign_line(campaign.name, summary))
+    for verdict in summary["verdicts"]:
+        if not verdict["passed"]:
+            print(f"    failed: {verdict['threshold']} = {verdict['value']!r} (limit {verdict['limit']!r})")
+    print(f"campaign folder: {out_dir} (summary.md, results.parquet)")
+    if outcome.status == "interrupted":
+        print(f"fastrot: {outcome.reason}", file=sys.stderr)
+        return 130
+    return 0 if summary["passed_all"] else 1
+
+
+def campaign_line(name: str, summary: dict) -> str:
+    low, high = summary["pass_rate_ci95"]
+    return (f"{name:28} {summary['runs']:5d} runs   pass {summary['passed']}/{summary['runs']} = "
+            f"{100 * summary['pass_rate']:.1f} % (95 % CI {100 * low:.1f}–{100 * high:.1f} %)  "
+            f"{'PASS' if summary['passed_all'] else 'FAIL'}")
+
+
+def _add_campaign_command(subparsers) -> None:
+    from fastrot.campaign import KEEP
+
+    parser = subparsers.add_parser(
+        "campaign", help="fly a scenario many times across drawn parameters (Dask), with statistics")
+    parser.add_argument("scenario", help="a scenario with a [campaign] table, or a campaign file naming its scenario")
+    parser.add_argument("--runs", type=int, metavar="N", help="number of runs (default: the file's campaign.runs)")
+    parser.add_argument("--out", metavar="DIR", help="results folder (default runs/campaigns/<name>); "
+                                                     "the same folder again resumes")
+    parser.add_argument("--scheduler", metavar="ADDRESS",
+                        help="an existing Dask scheduler, e.g. tcp://host:8786 (default: a local cluster)")
+    parser.add_argument("--workers", type=int, metavar="N",
+                        help="worker processes of the local cluster (default: one per core)")
+    parser.add_argument("--keep", choices=KEEP, default="failures",
+                        help="which full run folders to write (default: failures and the 10 worst)")
+    parser.add_argument("--dashboard-address", default=":8787", metavar="[HOST]:PORT",
+                        help="the local cluster's dashboard (default :8787; :0 picks a free port)")
+    parser.set_defaults(handler=_campaign)
+
+
 def _add_run_commands(subparsers) -> None:
     run_parser = subparsers.add_parser("run", help="fly one scenario and write its run folder")
     run_parser.add_argument("scenario", help="scenario file (scenarios/*.toml)")
@@ -122,10 +178,12 @@ def build_parser() -> argparse.ArgumentParser:
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     _add_fmu_commands(subparsers)
     _add_run_commands(subparsers)
+    _add_campaign_command(subparsers)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
+    from fastrot.campaign.engine import CampaignError
     from fastrot.fmu import FmuBuildError
     from fastrot.runner import UsageError
 
@@ -135,7 +193,7 @@ def main(argv: list[str] | None = None) -> int:
     except FmuBuildError as error:
         print(f"fastrot: error: {error}", file=sys.stderr)
         return 1
-    except (ScenarioError, UsageError) as error:
+    except (ScenarioError, UsageError, CampaignError) as error:
         # input a user can fix: one line naming the file and key or the argument, argparse's usage status
         print(f"fastrot: error: {error}", file=sys.stderr)
         return 2

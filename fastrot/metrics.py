@@ -241,6 +241,7 @@ def check_thresholds(metrics: dict, thresholds) -> tuple[list[dict], bool]:
     """Evaluate each threshold; a missing or null metric fails with a reason that says so."""
     verdicts = []
     for threshold in thresholds:
+        limit = None
         try:
             value = lookup(metrics, threshold.metric)
         except (KeyError, IndexError, ValueError, TypeError):
@@ -259,11 +260,14 @@ def check_thresholds(metrics: dict, thresholds) -> tuple[list[dict], bool]:
                     bound = None
                 passed = bound is not None and value <= bound + threshold.margin
                 note = f"{threshold.value} = {bound!r}" + (f" + {threshold.margin:g}" if threshold.margin else "")
+                limit = None if bound is None else bound + threshold.margin
             else:
                 passed, note = value == threshold.value, ""
-        verdicts.append(
-            {"metric": threshold.metric, threshold.kind: threshold.value, "value": value, "passed": bool(passed), "note": note}
-        )
+        verdict = {"metric": threshold.metric, threshold.kind: threshold.value, "value": value, "passed": bool(passed),
+                   "note": note}
+        if threshold.kind == "max_metric":  # the bound it was held to: the other metric plus the margin
+            verdict["limit"] = limit if value is not None else None
+        verdicts.append(verdict)
     return verdicts, all(v["passed"] for v in verdicts)
 
 

@@ -26,6 +26,11 @@ Layout (every table but `[scenario]` and `[[phases]]` is optional):
                     same run, plus an optional margin in the metric's unit); several rules
                     in one table all apply
     [telemetry]     rates = { MESSAGE = hz }
+    [campaign]      draws over these keys, flown by `fastrot campaign` (fastrot/campaign/plan.py);
+                    a single run ignores it
+
+`--set` keys are dotted paths; an array of tables is indexed by an entry's name or its 0-based
+position, e.g. `phases.roll.stick` or `phases.2.duration_s`.
 """
 
 from __future__ import annotations
@@ -83,6 +88,7 @@ _TOP_LEVEL = {
     "phases",
     "thresholds",
     "telemetry",
+    "campaign",
 }
 
 
@@ -144,13 +150,20 @@ class Scenario:
         return {**self.estimator, **self.shadows[name]}
 
 
-def load_scenario(path: str | Path, overrides: list[str] | None = None, seed: int | None = None) -> Scenario:
-    """Read and validate a scenario file; `overrides` are "dotted.key=value" strings (TOML values)."""
+def load_scenario(path: str | Path, overrides: list[str] | None = None, seed: int | None = None,
+                  text: str | None = None) -> Scenario:
+    """Read and validate a scenario file; `overrides` are "dotted.key=value" strings (TOML values).
+
+    `text`, when given, is the file's content (a campaign's worker gets it from the client, so that
+    it need not see the client's files); `path` then only names it and anchors relative paths.
+    """
     path = Path(path)
-    if not path.is_file():
-        raise ScenarioError(f"{path}: no such scenario file")
+    if text is None:
+        if not path.is_file():
+            raise ScenarioError(f"{path}: no such scenario file")
+        text = path.read_text()
     try:
-        raw = tomllib.loads(path.read_text())
+        raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as error:
         raise ScenarioError(f"{path}: not valid TOML: {error}") from None
     for override in overrides or []:
@@ -349,7 +362,23 @@ def _apply_override(path: Path, raw: dict, override: str) -> None:
     parts = key.strip().split(".")
     table = raw
     for part in parts[:-1]:
-        table = table.setdefault(part, {})
-        if not isinstance(table, dict):
+        if isinstance(table, list):  # an array of tables: [[phases]] by name or position
+            table = _array_entry(path, override, table, part)
+        else:
+            table = table.setdefault(part, {})
+        if not isinstance(table, (dict, list)) or (isinstance(table, list) and not all(isinstance(e, dict) for e in table)):
             raise ScenarioError(f"{path}: --set {override!r}: {part} is not a table")
+    if isinstance(table, list):
+        raise ScenarioError(f"{path}: --set {override!r}: {parts[-2] if len(parts) > 1 else parts[-1]} is an array "
+                            "of tables; name an entry and a key in it")
     table[parts[-1]] = value
+
+
+def _array_entry(path: Path, override: str, entries: list, part: str) -> dict:
+    named = [entry for entry in entries if entry.get("name") == part]
+    if len(named) == 1:
+        return named[0]
+    if part.isdigit() and int(part) < len(entries):
+        return entries[int(part)]
+    names = ", ".join(str(entry.get("name")) for entry in entries)
+    raise ScenarioError(f"{path}: --set {override!r}: no entry {part!r} (names: {names}; or 0 to {len(entries) - 1})")

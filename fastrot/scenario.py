@@ -12,7 +12,10 @@ Layout (every table but `[scenario]` and `[[phases]]` is optional):
                     truth_reference (bool: also fly the controller on truth, for reference),
                     estimator_fmu (an FMI 2 FMU with DcmEstimator's interface to fly instead of
                     the built one; a path relative to the scenario file)
-    [glider]        keyword arguments of fastrot.glider.JSBSimGlider (e.g. initial = {...})
+    [glider]        keyword arguments of fastrot.glider.JSBSimGlider: initial = {...},
+                    wind = { speed_mps, from_deg, down_mps }, turbulence = { model,
+                    severity, wind_at_20ft_mps } (JSBSim's own wind and MIL-F-8785C
+                    turbulence, aircraft/fastrot_glider/README.md; gusts from the seed)
     [turntable]     keyword arguments of fastrot.turntable.Turntable
     [sensors]       the configuration of fastrot.sensors.SensorModel
     [controller]    the configuration of fastrot.controller.Controller

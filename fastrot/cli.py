@@ -57,8 +57,7 @@ def _run(arguments: argparse.Namespace) -> int:
 
 
 def _suite(arguments: argparse.Namespace) -> int:
-    from pathlib import Path
-
+    from fastrot.campaign import is_campaign_file
     from fastrot.runner import run_suite, summary_table, write_junit
 
     paths = []
@@ -67,13 +66,35 @@ def _suite(arguments: argparse.Namespace) -> int:
         paths.extend(sorted(path.glob("*.toml")) if path.is_dir() else [path])
     if not paths:
         raise ScenarioError(f"no scenario files in {', '.join(arguments.paths or ['scenarios'])}")
-    results = run_suite(paths, arguments.out, workers=arguments.jobs)
-    print(summary_table(results))
+    campaigns = [path for path in paths if is_campaign_file(path)]
+    scenarios = [path for path in paths if path not in campaigns]
+    results = run_suite(scenarios, arguments.out, workers=arguments.jobs) if scenarios else []
+    if results:
+        print(summary_table(results))
     if arguments.junit:
         write_junit(arguments.junit, results)
     failed = sum(not metrics["passed"] for metrics in results)
-    print(f"{len(results) - failed} passed, {failed} failed")
+    for path in campaigns:  # each on a local cluster of its own, after the scenarios
+        failed += not _suite_campaign(path, Path(arguments.out), arguments.jobs)
+    total = len(results) + len(campaigns)
+    print(f"{total - failed} passed, {failed} failed")
     return 1 if failed else 0
+
+
+def _suite_campaign(path: Path, out_root: Path, workers: int | None) -> bool:
+    from fastrot.campaign import load_campaign, run_campaign, summarise, write_summary
+
+    campaign = load_campaign(path)
+    out_dir = out_root / campaign.name
+    outcome = run_campaign(campaign, out_dir, campaign.runs or 20, workers=workers, dashboard=":0",
+                           log=lambda text: None)
+    summary = summarise(outcome.rows.values(), campaign)
+    write_summary(out_dir, campaign, summary, outcome)
+    print(campaign_line(campaign.name, summary))
+    for verdict in summary["verdicts"]:
+        if not verdict["passed"]:
+            print(f"    failed: {verdict['threshold']} = {verdict['value']!r} (limit {verdict['limit']!r})")
+    return outcome.status == "completed" and summary["passed_all"]
 
 
 def _replay(arguments: argparse.Namespace) -> int:
@@ -152,8 +173,8 @@ def _add_run_commands(subparsers) -> None:
     _add_mavlink_options(run_parser, "also stream live MAVLink, e.g. udpout:127.0.0.1:14550")
     run_parser.set_defaults(handler=_run)
 
-    suite_parser = subparsers.add_parser("suite", help="run scenarios as a pass/fail regression suite")
-    suite_parser.add_argument("paths", nargs="*", help="scenario files or folders (default: scenarios/)")
+    suite_parser = subparsers.add_parser("suite", help="run scenarios (and campaigns) as a pass/fail regression suite")
+    suite_parser.add_argument("paths", nargs="*", help="scenario or campaign files, or folders (default: scenarios/)")
     suite_parser.add_argument("--out", metavar="DIR", default="runs/suite", help="folder for the run folders")
     suite_parser.add_argument("--jobs", type=int, metavar="N", help="parallel processes (default: one per core)")
     suite_parser.add_argument("--junit", metavar="FILE", help="write JUnit XML here")

@@ -234,6 +234,8 @@ def _fly_all(client, campaign, todo, out_dir, keep, journal, rows, runs, log) ->
             row = error_row(spec, f"its worker died twice: {error}", attempts=attempt)
         except Exception as error:  # noqa: BLE001 - lost connection, cancelled: the run has no row
             row = error_row(spec, f"{type(error).__name__}: {error}", attempts=attempt)
+        if row["status"] == "interrupted":  # Ctrl-C reached the worker too: not a result, fly it again
+            continue
         row["attempts"] = attempt
         journal.append(row)
         rows[spec.index] = row

@@ -139,7 +139,7 @@ class Journal:
                     row = json.loads(line)
                 except ValueError:
                     continue
-                if isinstance(row, dict) and isinstance(row.get("index"), int):
+                if isinstance(row, dict) and isinstance(row.get("index"), int) and row.get("status") != "interrupted":
                     rows[row["index"]] = row
         return rows
 

@@ -99,7 +99,7 @@ def make_row(spec, metrics: dict, wall_time_s: float, worker: str, attempts: int
     worst = max(ratios, default=0.0)
     if row["status"] != "completed":
         worst = math.inf
-    row["worst_ratio"] = worst if math.isfinite(worst) else None
+    row["worst_ratio"] = worst  # +inf: a threshold not measured, or a run that did not complete
     row["worst_threshold"] = verdicts[ratios.index(max(ratios))]["metric"] if ratios else None
     row.update(parameter_columns(spec.values))
     row["overrides"] = json.dumps(list(spec.overrides))

@@ -29,7 +29,7 @@ def wilson_interval(successes: int, trials: int, z: float = 1.959964) -> tuple[f
 
 def _badness(row: dict) -> float:
     ratio = row.get("worst_ratio")
-    return math.inf if ratio is None else ratio
+    return math.inf if ratio is None else float(ratio)
 
 
 def worst_rows(rows, count: int) -> list[dict]:
@@ -55,7 +55,8 @@ def percentile_table(rows, metrics) -> list[dict]:
     table = []
     for metric, rule in metrics:
         values = metric_values(rows, metric)
-        entry = {"metric": metric, "rule": rule, "measured": int(values.size)}
+        flags = [row.get(f"metric.{metric}") for row in rows if isinstance(row.get(f"metric.{metric}"), bool)]
+        entry = {"metric": metric, "rule": rule, "measured": int(values.size) + len(flags), "true": sum(flags)}
         for q in PERCENTILES:
             entry[f"p{q}"] = float(np.percentile(values, q)) if values.size else None
         entry["max"] = float(values.max()) if values.size else None
@@ -92,10 +93,9 @@ def sensitivity(rows, limit: int = 8) -> list[dict]:
     the failure rate in its lowest and highest thirds: which parameters explain the failures."""
     from scipy.stats import spearmanr
 
-    rows = [row for row in rows if row.get("worst_ratio") is not None]
     if len(rows) < 5:
         return []
-    badness = np.array([row["worst_ratio"] for row in rows])
+    badness = np.array([_badness(row) for row in rows])  # ranks: +inf is simply the worst
     failed = np.array([not row["passed"] for row in rows])
     columns = sorted({column for row in rows for column in row if column.startswith("param.")})
     table = []
@@ -167,6 +167,10 @@ def write_summary(out_dir: Path, campaign, summary: dict, outcome) -> Path:
     lines += ["## Thresholded metrics over the runs", "",
               "| metric | rule | runs measured | p50 | p95 | p99 | max |", "|---|---|---|---|---|---|---|"]
     for entry in summary["percentiles"]:
+        if entry["p50"] is None and entry["measured"]:  # a flag, such as recovered = true
+            lines.append(f"| {entry['metric']} | {entry['rule']} | {entry['measured']} | true in {entry['true']} "
+                         f"runs | | | |")
+            continue
         lines.append(f"| {entry['metric']} | {entry['rule']} | {entry['measured']} | {_format(entry['p50'])} | "
                      f"{_format(entry['p95'])} | {_format(entry['p99'])} | {_format(entry['max'])} |")
     lines += ["", "## Failing thresholds, most frequent first", ""]
@@ -216,7 +220,8 @@ def _plots(out_dir: Path, summary: dict, rows: list[dict]) -> None:
         limits = summary["limits"]
         for axis, entry in zip(axes.flat, numeric):
             values = np.sort(metric_values(rows, entry["metric"]))
-            axis.step(values, np.arange(1, values.size + 1) / values.size, where="post")
+            # over all the runs: those that did not measure it keep the curve below 1
+            axis.step(values, np.arange(1, values.size + 1) / len(rows), where="post")
             limit = limits.get((entry["metric"], entry["rule"]))
             if limit is not None:
                 axis.axvline(limit, color="tab:red", linestyle="--", label=f"{entry['rule']} {limit:g}")
@@ -232,9 +237,12 @@ def _plots(out_dir: Path, summary: dict, rows: list[dict]) -> None:
     if explaining:
         figure, axes = plt.subplots(1, len(explaining), figsize=(5 * len(explaining), 3.6), squeeze=False)
         for axis, entry in zip(axes.flat, explaining):
-            points = [(row.get(f"param.{entry['parameter']}"), row["worst_ratio"], row["passed"]) for row in rows
-                      if row.get("worst_ratio") is not None and _number(row.get(f"param.{entry['parameter']}"))]
+            points = [(row.get(f"param.{entry['parameter']}"), _badness(row), row["passed"]) for row in rows
+                      if _number(row.get(f"param.{entry['parameter']}"))]
             x, y, ok = (np.array(column) for column in zip(*points))
+            finite = y[np.isfinite(y)]
+            top = 1.1 * max(finite.max() if finite.size else 1.0, 1.0)
+            y = np.where(np.isfinite(y), y, top)  # not measured or not completed: drawn along the top
             axis.scatter(x[ok], y[ok], s=10, label="passed")
             axis.scatter(x[~ok], y[~ok], s=10, color="tab:red", label="failed")
             axis.axhline(1.0, color="k", linewidth=0.8, linestyle="--")

@@ -59,11 +59,11 @@ def reference(tmp_path_factory):
 
 
 class DaskCluster:
-    """`dask scheduler` and `dask worker --nworkers 2` as processes of their own, on loopback."""
+    """`dask scheduler` and `dask worker --nworkers N` as processes of their own, on loopback."""
 
-    def __init__(self, folder: Path) -> None:
+    def __init__(self, folder: Path, workers: int = 2, allowed_failures: int = 3) -> None:
         self.file = folder / "scheduler.json"
-        environment = {**os.environ, "DASK_DISTRIBUTED__SCHEDULER__ALLOWED_FAILURES": "3"}
+        environment = {**os.environ, "DASK_DISTRIBUTED__SCHEDULER__ALLOWED_FAILURES": str(allowed_failures)}
         self.processes = [subprocess.Popen(
             ["dask", "scheduler", "--host", "127.0.0.1", "--port", "0", "--dashboard-address", ":0",
              "--scheduler-file", str(self.file)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
@@ -74,13 +74,13 @@ class DaskCluster:
         time.sleep(0.3)  # the file is written whole, but give the scheduler its first tick
         self.address = json.loads(self.file.read_text())["address"]
         self.processes.append(subprocess.Popen(
-            ["dask", "worker", self.address, "--nworkers", "2", "--nthreads", "1", "--no-dashboard",
+            ["dask", "worker", self.address, "--nworkers", str(workers), "--nthreads", "1", "--no-dashboard",
              "--host", "127.0.0.1"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
             start_new_session=True, env=environment))
         from distributed import Client
 
         self.client = Client(self.address, timeout="30s")
-        self.client.wait_for_workers(2, timeout=90)
+        self.client.wait_for_workers(workers, timeout=90)
 
     def worker_pids(self) -> dict[str, int]:
         return self.client.run(os.getpid)
@@ -214,3 +214,42 @@ def test_a_folder_of_another_campaign_is_refused(reference, tmp_path, capsys):
     assert main(["campaign", str(other), "--out", str(folder / "local")]) == 2
     error = capsys.readouterr().err
     assert "holds the results of another campaign" in error and len(error.strip().splitlines()) == 1
+
+
+def test_a_run_whose_worker_dies_twice_is_an_error_row_with_the_reason(tmp_path):
+    """The scheduler retries nothing here (allowed-failures 0): the client flies the run once more,
+    and records the second death."""
+    cluster = DaskCluster(tmp_path, workers=1, allowed_failures=0)
+    try:
+        path = tmp_path / "one.toml"
+        path.write_text(f"""
+[campaign]
+scenario = "{ROOT / 'scenarios' / 'rolling_dive.toml'}"
+runs = 1
+[campaign.draws]
+"glider.initial.heading_deg" = {{ uniform = [0.0, 360.0] }}
+""")
+        out = tmp_path / "out"
+        command = [sys.executable, "-m", "fastrot.cli", "campaign", str(path), "--out", str(out),
+                   "--scheduler", cluster.address, "--keep", "none"]
+        process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+        killed = []
+        deadline = time.monotonic() + 240
+        while len(killed) < 2 and time.monotonic() < deadline and process.poll() is None:
+            busy = [address for address, keys in cluster.client.processing().items()
+                    if any(str(key).startswith("fastrot-run-") for key in keys)]
+            if busy:
+                time.sleep(0.3)  # well into the flight
+                pid = cluster.client.run(os.getpid, workers=busy)[busy[0]]
+                if pid not in killed:
+                    os.kill(pid, signal.SIGKILL)
+                    killed.append(pid)
+            time.sleep(0.05)
+        output, errors = process.communicate(timeout=300)
+        assert len(killed) == 2, errors.decode()
+        rows = [json.loads(line) for line in (out / "rows.jsonl").read_text().splitlines()]
+        assert len(rows) == 1 and rows[0]["status"] == "error" and rows[0]["attempts"] == 2
+        assert "its worker died twice" in rows[0]["status_reason"]
+        assert process.returncode == 1  # the campaign (every run must pass) failed
+    finally:
+        cluster.close()

@@ -129,6 +129,63 @@
       </sum>
     </function>
 
+    <!-- The air-relative alpha rate. JSBSim's aero/alphadot-rad_sec leaves out how a wind fixed in
+         earth axes turns in body axes, d(w_b)/dt = -omega x w_b: at 580 deg/s in a 5 m/s wind it
+         reads 0.73 rad/s rms of alpha rate that the air does not see, which the downwash-lag moment
+         below turns into pitching. The missing term is (u_a (omega x w_b)_z - w_a (omega x w_b)_x) /
+         (u_a^2 + w_a^2), with w_b = (u, v, w) - (u_a, v_a, w_a); what is left, 0.019 rad/s rms, is
+         the one frame by which JSBSim's alpha rate lags. In still air (a total wind under 1e-6 ft/s,
+         JSBSim's round-off) the term is gated off, so calm flights fly as they did to the bit. -->
+    <function name="aero/alphadot-air-rad_sec">
+      <sum>
+        <property>aero/alphadot-rad_sec</property>
+        <product>
+          <gt>
+            <sum>
+              <abs><property>atmosphere/total-wind-north-fps</property></abs>
+              <abs><property>atmosphere/total-wind-east-fps</property></abs>
+              <abs><property>atmosphere/total-wind-down-fps</property></abs>
+            </sum>
+            <value>1e-6</value>
+          </gt>
+          <quotient>
+            <difference>
+              <product>
+                <property>velocities/u-aero-fps</property>
+                <difference>  <!-- (omega x w_b)_z = p w_y - q w_x -->
+                  <product>
+                    <property>velocities/p-rad_sec</property>
+                    <difference><property>velocities/v-fps</property><property>velocities/v-aero-fps</property></difference>
+                  </product>
+                  <product>
+                    <property>velocities/q-rad_sec</property>
+                    <difference><property>velocities/u-fps</property><property>velocities/u-aero-fps</property></difference>
+                  </product>
+                </difference>
+              </product>
+              <product>
+                <property>velocities/w-aero-fps</property>
+                <difference>  <!-- (omega x w_b)_x = q w_z - r w_y -->
+                  <product>
+                    <property>velocities/q-rad_sec</property>
+                    <difference><property>velocities/w-fps</property><property>velocities/w-aero-fps</property></difference>
+                  </product>
+                  <product>
+                    <property>velocities/r-rad_sec</property>
+                    <difference><property>velocities/v-fps</property><property>velocities/v-aero-fps</property></difference>
+                  </product>
+                </difference>
+              </product>
+            </difference>
+            <sum>
+              <product><property>velocities/u-aero-fps</property><property>velocities/u-aero-fps</property></product>
+              <product><property>velocities/w-aero-fps</property><property>velocities/w-aero-fps</property></product>
+            </sum>
+          </quotient>
+        </product>
+      </sum>
+    </function>
+
     <!-- Rotation about the velocity vector and about the stability z axis, non-dimensional
          (b/2V): a spin turns the aircraft about its velocity, which strip theory (aero_tables.py)
          tabulates as "rotary" increments; the remaining stability-axis yaw rate drives the
@@ -1524,7 +1581,7 @@
           <property>metrics/Sw-sqft</property>
           <property>metrics/cbarw-ft</property>
           <property>aero/ci2vel</property>
-          <property>aero/alphadot-rad_sec</property>
+          <property>aero/alphadot-air-rad_sec</property>
           <value>-5.1</value>
         </product>
       </function>

@@ -116,7 +116,7 @@ def test_a_dask_cluster_single_runs_and_the_local_cluster_give_the_same_rows(ref
     for index in range(RUNS):
         spec = campaign.run(index)
         line = campaign.reproduction(spec)
-        assert (f"`{line}`" in text) == (index in worst)  # the summary prints the ten worst
+        assert text.count(f"`{line}`") == (2 if index in worst else 1)  # every run, and the ten worst again
         words = shlex.split(line)
         assert words[:2] == ["fastrot", "run"]
         out = tmp_path / f"single-{index}"

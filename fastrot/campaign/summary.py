@@ -198,6 +198,13 @@ def write_summary(out_dir: Path, campaign, summary: dict, outcome) -> Path:
         lines.append("Too few measured runs to say.")
     lines += ["", "Files: `results.parquet` (one row per run), `rows.jsonl` (the journal it is made from), "
               "`cdfs.png`, `sensitivity.png`, `runs/run-NNNNN/` (the kept run folders).", ""]
+    lines += ["## Every run", "", "<details><summary>Each run's verdict and the command that flies it alone"
+              "</summary>", "", "| run | status | verdict | worst ratio | command |", "|---|---|---|---|---|"]
+    for row in sorted(outcome.rows.values(), key=lambda row: row["index"]):
+        command = campaign.reproduction(campaign.run(row["index"]))
+        lines.append(f"| {row['index']} | {row['status']} | {'PASS' if row['passed'] else 'FAIL'} | "
+                     f"{_format(row.get('worst_ratio'))} | `{command}` |")
+    lines += ["", "</details>", ""]
     path = out_dir / "summary.md"
     temporary = out_dir / ".summary.md.tmp"
     temporary.write_text("\n".join(lines))

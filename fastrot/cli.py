@@ -113,9 +113,12 @@ def _campaign(arguments: argparse.Namespace) -> int:
     from fastrot.runner import UsageError
 
     signal.signal(signal.SIGTERM, _interrupt)
+    for option, value in (("--runs", arguments.runs), ("--workers", arguments.workers)):
+        if value is not None and value < 1:
+            raise UsageError(f"{option} {value}: must be at least 1")
     campaign = load_campaign(arguments.scenario)
-    runs = arguments.runs or campaign.runs
-    if not runs or runs < 1:
+    runs = arguments.runs if arguments.runs is not None else campaign.runs
+    if runs is None:
         raise UsageError(f"{arguments.scenario}: how many runs? give --runs N (the file sets no campaign.runs)")
     out_dir = Path(arguments.out or f"runs/campaigns/{campaign.name}")
     outcome = run_campaign(campaign, out_dir, runs, scheduler=arguments.scheduler, workers=arguments.workers,

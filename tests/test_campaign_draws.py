@@ -185,3 +185,20 @@ def test_every_shipped_campaign_loads_and_draws_the_envelope():
                 "sensors.accel_cross_axis_pct"} <= keys, path
         assert any(t.label == "pass_rate_min" and t.limit == 0.95 for t in campaign.thresholds), path
         assert campaign.runs and campaign.runs >= 100
+
+
+@pytest.mark.parametrize("options, words", [
+    (["--runs", "0"], "--runs 0: must be at least 1"),
+    (["--workers", "0"], "--workers 0: must be at least 1"),
+    (["--out", "/dev/null"], "exists and is not a folder"),
+])
+def test_campaign_options_it_cannot_use_are_one_line_and_status_2(tmp_path, capsys, options, words):
+    path = tmp_path / "c.toml"
+    path.write_text(f'[campaign]\nscenario = "{ROOT / "scenarios" / "hand_launch.toml"}"\nruns = 2\n'
+                    '[campaign.draws]\n"sensors.power_up_roll_deg" = { uniform = [-1.0, 1.0] }\n')
+    arguments = ["campaign", str(path), *options]
+    if "--out" not in options:
+        arguments += ["--out", str(tmp_path / "out")]
+    assert main(arguments) == 2
+    error = capsys.readouterr().err.strip()
+    assert len(error.splitlines()) == 1 and words in error

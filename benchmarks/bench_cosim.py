@@ -16,10 +16,10 @@ Cases:
     time (JSBSim through its Python API): what the C steps of loop/ save;
   * bare JSBSim: the same glider from the same initial state, `fdm.run()` at the same physics rate
     with the surface commands the co-simulation recorded, set at the same controller ticks —
-    the floor the co-simulation is measured against (issue 4: target <= 1.5x);
+    the floor the co-simulation is measured against (target <= 1.5x);
   * the plant alone: the same flight through JSBSimGlider.advance at the IMU rate (JSBSim plus the
     truth reads the sensors need);
-  * the real-time factor of each flight (issue 4: target >= 150x with JSBSim at 400 Hz, estimator
+  * the real-time factor of each flight (target >= 150x with JSBSim at 400 Hz, estimator
     200 Hz);
   * the whole job of `fastrot run` (the flight with tlog, the truth-flown reference, the run folder
     with its plots), without the process start-up;

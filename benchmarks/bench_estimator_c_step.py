@@ -1,6 +1,6 @@
 """Benchmark: the estimator's C step alone, through a small C driver that dlopens the FMU binary
 (the one `fastrot fmu build` makes) and times set inputs + doStep + get outputs, and doStep alone.
-Target (issue 2): <= 1 us per doStep.
+Target: <= 1 us per doStep.
 
     python benchmarks/bench_estimator_c_step.py [STEPS]
 """

@@ -1,7 +1,7 @@
 """Benchmark: the estimator FMU stepped from Python, one IMU sample per call, as the co-simulation
 loop does: fastrot.estimator.Estimator.step (preallocated ctypes arrays: set inputs, doStep, get
 outputs), its batch form Estimator.run, and fmpy's public API for comparison.
-Target (issue 2): <= 6 us per step.
+Target: <= 6 us per step.
 
     python benchmarks/bench_estimator_python_loop.py [STEPS]
 """

@@ -2,7 +2,7 @@
 
 fmpy loads the FMU and runs its life cycle (instantiate, initialise, reset, free). The per-step
 path then calls the binary's fmi2SetReal / DoStep / GetReal (or the fmi3 ones) directly with
-ctypes arrays built once: fmpy's public per-call API costs about 3x more (FIELD_NOTES).
+ctypes arrays built once: fmpy's public per-call API costs about 3x more (measured).
 
 After each `step`, the estimate is read from one flat float64 buffer `outputs`, laid out as
 `output_layout` ((name, first index, shape) like fastrot.plant.TRUTH_LAYOUT); the attributes

@@ -36,7 +36,7 @@ FMI_VERSIONS = (2, 3)
 
 # -fvisibility=hidden keeps the core's dcm_* symbols private; the FMI headers mark the fmi2*/fmi3*
 # entry points visible. -lm: the core needs libm, and a binary that does not name it only loads
-# into processes that already have it (FIELD_NOTES).
+# into processes that already have it (measured).
 COMPILE_FLAGS = ("-std=c99", "-O2", "-fPIC", "-shared", "-fvisibility=hidden", "-Wall", "-Wextra")
 LINK_LIBRARIES = ("-lm",)
 BANK_LINK_LIBRARIES = ("-pthread",)  # the bank's worker thread

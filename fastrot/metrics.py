@@ -1,7 +1,7 @@
 """Measures of estimator quality: attitude error, gyro-gain calibration, dizziness, stabilization.
 
 Everything here works on whole time series (NumPy arrays with time along the first axis), so the
-co-simulation loop only records and this module measures. Conventions: shared/CONVENTIONS.md.
+co-simulation loop only records and this module measures. Conventions: docs/conventions.md.
 """
 
 from __future__ import annotations
@@ -66,7 +66,7 @@ def euler_error_deg(dcm_est: np.ndarray, dcm_true: np.ndarray) -> np.ndarray:
     return np.degrees(wrap_angle(euler_from_dcm(dcm_est) - euler_from_dcm(dcm_true)))
 
 
-# Dizziness is the worst attitude error in this window after a fast-rotation phase ends (issue 4).
+# Dizziness is the worst attitude error in this window after a fast-rotation phase ends .
 DIZZINESS_WINDOW_S = 10.0
 # The first seconds of a sustained rotation are the gyro gains' calibration transient; the settled
 # error is measured from this long after the start of a fast-rotation phase.

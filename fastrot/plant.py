@@ -4,7 +4,7 @@ Two plants implement it: `fastrot.glider.JSBSimGlider` (JSBSim flying our sailpl
 `fastrot.turntable.Turntable` (the seed's record-player bench rig, kinematic).
 
 A plant owns one `Truth` object and updates it in place on every `advance`, so the loop can read
-it without allocating. Frames and units follow shared/CONVENTIONS.md.
+it without allocating. Frames and units follow docs/conventions.md.
 """
 
 from __future__ import annotations

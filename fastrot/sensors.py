@@ -4,7 +4,7 @@ Deterministic from a seed: the chip's fixed errors (drawn where the configuratio
 and every noise stream come from `numpy.random.Generator`s spawned from one `SeedSequence(seed)`,
 so the same configuration and seed give bit-identical samples.
 
-Measurement models (body = the board's FRD axes, conventions in shared/CONVENTIONS.md):
+Measurement models (body = the board's FRD axes, conventions in docs/conventions.md):
 
     gyro   = q(sat(M_g ω + b_g − o_g + w_g(t) + n_g))
     accel  = q(sat(M_a f_imu + b_a − o_a + w_a(t) + n_a)),   f_imu = f + ω̇ × r + ω × (ω × r)

@@ -7,7 +7,7 @@ while it sat tilted, so the accelerometer reads level while the gyro axes are ti
 rate and hands over each reading only after a latency.
 
 Everything here is exact arithmetic on the rate profile (no integration), so the streams carry no
-numerical error of their own. Frames and units: shared/CONVENTIONS.md (NED, FRD, SI).
+numerical error of their own. Frames and units: docs/conventions.md (NED, FRD, SI).
 """
 
 from __future__ import annotations

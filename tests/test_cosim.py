@@ -337,7 +337,7 @@ def test_a_killed_run_leaves_its_data(tmp_path, signal_name):
 
 @pytest.mark.parametrize("text", [TURNTABLE, GLIDER], ids=["turntable", "glider"])
 def test_same_scenario_and_seed_give_bit_identical_runs(tmp_path, text):
-    """shared/CONVENTIONS.md: the same scenario file and seed give bit-identical outputs."""
+    """docs/conventions.md: the same scenario file and seed give bit-identical outputs."""
     scenario = load_scenario(scenario_file(tmp_path, text))
     first, second = cosim.simulate(scenario), cosim.simulate(scenario)
     assert first.series.keys() == second.series.keys()

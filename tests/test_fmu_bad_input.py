@@ -1,4 +1,4 @@
-"""Issue 2's bad-input rules, on both FMI versions: rejected samples warn and hold the estimate,
+"""The FMU's bad-input rules, on both FMI versions: rejected samples warn and hold the estimate,
 refused parameters name themselves and keep their old value, and illegal calls, unknown value
 references and NULL arguments return an error status without crashing or breaking the instance."""
 

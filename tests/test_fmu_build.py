@@ -125,7 +125,7 @@ def test_missing_compiler_raises_from_the_api(tmp_path, monkeypatch):
 def test_fmpy_compile_rebuilds_from_the_shipped_sources(fmi_version, tmp_path):
     """`fmpy compile` (CMake, from sources/ and the description's source list) builds a binary
     that gives the same outputs. Its binary does not link libm (fmpy compile ignores libraries,
-    see FIELD_NOTES); it loads here because the Python process has libm already."""
+    measured); it loads here because the Python process has libm already."""
     # The binary is left out, so the one in the result can only come from fmpy compile. (Replacing
     # an existing one is not reliable: CMake's install skips a file whose time differs from the new
     # one's by less than a second, and fmpy compile extracts the FMU just before it builds.)

@@ -1,7 +1,7 @@
 """The FMU in an FMI importer other than fmpy: the Open Simulation Platform's libcosim (FMI 2.0,
 through libcosimpy), driven with a constant sample, gives the outputs our fmpy driver gives.
 (libcosim's own log lines on stderr include a spurious complaint about the `time` variable; see
-FIELD_NOTES.)"""
+measured.)"""
 
 import numpy as np
 import pytest

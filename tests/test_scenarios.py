@@ -12,7 +12,7 @@ from fastrot.scenario import load_scenario
 
 SCENARIOS = sorted((Path(__file__).resolve().parent.parent / "scenarios").glob("*.toml"))
 
-#: scenario name -> why its thresholds are not met (measured; see the issue notes)
+#: scenario name -> why its thresholds are not met (measured)
 KNOWN_FAILURES: dict[str, str] = {}
 
 # Long scenarios stay out of the default run; every feature they use is covered by a short one.

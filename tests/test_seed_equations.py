@@ -5,7 +5,7 @@ Each test drives fastrot.estimator.Estimator (the DcmEstimator FMU through fmpy)
 turntable stream from seed_streams: rotation about the earth vertical, gyro axes tilted 1.5 deg from
 an accelerometer zeroed at power-up, as in the seed's bench tests. Every extension under test is
 also run switched off (or replaced by its predecessor), so each test fails if the extension is
-missing or wrong. Cross-check numbers: shared/FIELD_NOTES.md, "The seed's numbers".
+missing or wrong. Cross-checked against an independent implementation of the seed's equations.
 """
 
 import math

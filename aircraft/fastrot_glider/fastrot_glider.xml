@@ -1592,7 +1592,7 @@
         <!-- Weathercock stability: fin V_v a_v eta = 0.045 * 2.78 * 0.9 = 0.113/rad, less the
              fuselage's destabilising -0.025/rad (estimate for a slim pod-and-boom):
              0.088 in clean flow. Sized so the yaw frequency stays above a 600 deg/s roll rate
-             (inertial coupling: FIELD_NOTES measured a tumble at Cn_beta 0.017, none at 0.08). -->
+             (inertial coupling: a tumble was measured at Cn_beta 0.017, none at 0.08). -->
         <description>Yaw due to sideslip</description>
         <product>
           <property>aero/qbar-psf</property>

@@ -105,7 +105,7 @@ class Campaign:
     def identity(self) -> str:
         """A digest of everything that decides the runs' numbers (a results folder is kept per identity)."""
         declared = {
-            "scenario": self.scenario_text,
+            "scenario": tomllib.loads(self.scenario_text),  # its values: a comment changes no run
             "seed": self.seed,
             "draws": [[draw.key, repr(draw.tree), draw.same] for draw in self.draws],
         }

@@ -68,7 +68,7 @@ class DaskCluster:
             ["dask", "scheduler", "--host", "127.0.0.1", "--port", "0", "--dashboard-address", ":0",
              "--scheduler-file", str(self.file)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
             start_new_session=True, env=environment)]
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + 120
         while not self.file.exists() and time.monotonic() < deadline:
             time.sleep(0.1)
         time.sleep(0.3)  # the file is written whole, but give the scheduler its first tick
@@ -79,8 +79,9 @@ class DaskCluster:
             start_new_session=True, env=environment))
         from distributed import Client
 
-        self.client = Client(self.address, timeout="30s")
-        self.client.wait_for_workers(workers, timeout=90)
+        # generous: on a loaded 2-core machine a new scheduler has taken over 30 s to answer
+        self.client = Client(self.address, timeout="120s")
+        self.client.wait_for_workers(workers, timeout=180)
 
     def worker_pids(self) -> dict[str, int]:
         return self.client.run(os.getpid)

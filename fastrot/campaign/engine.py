@@ -117,7 +117,7 @@ def _client(scheduler: str | None, workers: int | None, dashboard: str):
 
     if scheduler:
         try:
-            return Client(scheduler, timeout="20s"), None
+            return Client(scheduler, timeout="60s"), None
         except (OSError, TimeoutError) as error:
             raise CampaignError(f"--scheduler {scheduler}: cannot connect: {error}") from None
     import logging

@@ -254,3 +254,15 @@ runs = 1
         assert process.returncode == 1  # the campaign (every run must pass) failed
     finally:
         cluster.close()
+
+
+def test_the_suite_flies_a_campaign_file_beside_scenarios(tmp_path, capsys):
+    path = write_campaign(tmp_path, runs=4)
+    status = main(["suite", str(path), str(ROOT / "scenarios" / "hand_launch.toml"), "--out", str(tmp_path / "suite")])
+    output = capsys.readouterr().out
+    assert "hand_launch" in output and "short" in output and "4 runs" in output
+    rows = Journal(tmp_path / "suite" / "short").read()
+    assert sorted(rows) == [0, 1, 2, 3]
+    campaign_passed = sum(row["passed"] for row in rows.values()) >= 2  # its pass_rate_min is 0.5
+    assert output.strip().splitlines()[-1] == f"{1 + campaign_passed} passed, {1 - campaign_passed} failed"
+    assert status == (0 if campaign_passed else 1)

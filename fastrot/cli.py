@@ -47,10 +47,13 @@ def _run(arguments: argparse.Namespace) -> int:
     from fastrot.scenario import load_scenario
 
     # `kill` ends a run like Ctrl-C: with its data written and status "interrupted"
+    from fastrot.catalog import resolve
+
     signal.signal(signal.SIGTERM, _interrupt)
-    scenario = load_scenario(arguments.scenario, overrides=arguments.set, seed=arguments.seed)
+    scenario = load_scenario(resolve(arguments.scenario), overrides=arguments.set, seed=arguments.seed)
     out_dir = arguments.out or f"runs/{scenario.name}"
-    metrics = run_scenario(scenario, out_dir, live_url=arguments.mavlink, speed=arguments.speed)
+    metrics = run_scenario(scenario, out_dir, live_url=arguments.mavlink, speed=arguments.speed,
+                           report=not arguments.no_plots)
     print(summary_table([metrics]))
     print(f"run folder: {out_dir}")
     return 0 if metrics["passed"] else 1
@@ -60,12 +63,15 @@ def _suite(arguments: argparse.Namespace) -> int:
     from fastrot.campaign import is_campaign_file
     from fastrot.runner import run_suite, summary_table, write_junit
 
+    from fastrot.catalog import resolve, shipped_folder
+
     paths = []
-    for name in arguments.paths or ["scenarios"]:
-        path = Path(name)
+    names = arguments.paths or [str(shipped_folder("scenarios") or "scenarios")]
+    for name in names:
+        path = Path(name) if Path(name).is_dir() else resolve(name)
         paths.extend(sorted(path.glob("*.toml")) if path.is_dir() else [path])
     if not paths:
-        raise ScenarioError(f"no scenario files in {', '.join(arguments.paths or ['scenarios'])}")
+        raise ScenarioError(f"no scenario files in {', '.join(names)}")
     campaigns = [path for path in paths if is_campaign_file(path)]
     scenarios = [path for path in paths if path not in campaigns]
     results = run_suite(scenarios, arguments.out, workers=arguments.jobs) if scenarios else []
@@ -112,11 +118,13 @@ def _campaign(arguments: argparse.Namespace) -> int:
     from fastrot.campaign import load_campaign, run_campaign, summarise, write_summary
     from fastrot.runner import UsageError
 
+    from fastrot.catalog import resolve
+
     signal.signal(signal.SIGTERM, _interrupt)
     for option, value in (("--runs", arguments.runs), ("--workers", arguments.workers)):
         if value is not None and value < 1:
             raise UsageError(f"{option} {value}: must be at least 1")
-    campaign = load_campaign(arguments.scenario)
+    campaign = load_campaign(resolve(arguments.scenario, "campaigns"))
     runs = arguments.runs if arguments.runs is not None else campaign.runs
     if runs is None:
         raise UsageError(f"{arguments.scenario}: how many runs? give --runs N (the file sets no campaign.runs)")
@@ -151,7 +159,8 @@ def _add_campaign_command(subparsers) -> None:
 
     parser = subparsers.add_parser(
         "campaign", help="fly a scenario many times across drawn parameters (Dask), with statistics")
-    parser.add_argument("scenario", help="a scenario with a [campaign] table, or a campaign file naming its scenario")
+    parser.add_argument("scenario", help="a scenario with a [campaign] table, a campaign file naming its scenario, "
+                                         "or the name of a shipped campaign (fastrot list)")
     parser.add_argument("--runs", type=int, metavar="N", help="number of runs (default: the file's campaign.runs)")
     parser.add_argument("--out", metavar="DIR", help="results folder (default runs/campaigns/<name>); "
                                                      "the same folder again resumes")
@@ -166,9 +175,24 @@ def _add_campaign_command(subparsers) -> None:
     parser.set_defaults(handler=_campaign)
 
 
+def _list(arguments: argparse.Namespace) -> int:
+    from fastrot.catalog import KINDS, describe, shipped
+
+    for kind in KINDS:
+        print(f"{kind} (fastrot {'run' if kind == 'scenarios' else 'campaign'} NAME):")
+        for path in shipped(kind):
+            print(f"  {path.stem:32} {describe(path)}")
+    return 0
+
+
 def _add_run_commands(subparsers) -> None:
+    list_parser = subparsers.add_parser("list", help="list the scenarios and campaigns that ship with fastrot")
+    list_parser.set_defaults(handler=_list)
+
     run_parser = subparsers.add_parser("run", help="fly one scenario and write its run folder")
-    run_parser.add_argument("scenario", help="scenario file (scenarios/*.toml)")
+    run_parser.add_argument("scenario", help="a scenario file, or the name of a shipped one (fastrot list)")
+    run_parser.add_argument("--no-plots", action="store_true",
+                            help="write no plots and no summary.md (most of a short run's wall time)")
     run_parser.add_argument("--out", metavar="DIR", help="run folder (default runs/<scenario name>)")
     run_parser.add_argument("--seed", type=int, help="override the scenario's random seed")
     run_parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
@@ -177,7 +201,8 @@ def _add_run_commands(subparsers) -> None:
     run_parser.set_defaults(handler=_run)
 
     suite_parser = subparsers.add_parser("suite", help="run scenarios (and campaigns) as a pass/fail regression suite")
-    suite_parser.add_argument("paths", nargs="*", help="scenario or campaign files, or folders (default: scenarios/)")
+    suite_parser.add_argument("paths", nargs="*", help="scenario or campaign files or names, or folders "
+                                                       "(default: the shipped scenarios)")
     suite_parser.add_argument("--out", metavar="DIR", default="runs/suite", help="folder for the run folders")
     suite_parser.add_argument("--jobs", type=int, metavar="N", help="parallel processes (default: one per core)")
     suite_parser.add_argument("--junit", metavar="FILE", help="write JUnit XML here")
@@ -195,10 +220,25 @@ def _add_mavlink_options(parser, help_text: str, required: bool = False) -> None
                         help="live stream X times faster than real time (default 1)")
 
 
+def _versions() -> str:
+    """fastrot's version and those of the libraries its results depend on."""
+    from importlib import metadata
+
+    def version(name: str) -> str:
+        try:
+            return metadata.version(name)
+        except metadata.PackageNotFoundError:
+            return "not installed"
+
+    names = ("jsbsim", "fmpy", "numpy", "pymavlink", "distributed", "pyarrow")
+    return f"fastrot {__version__} (" + ", ".join(f"{name} {version(name)}" for name in names) + \
+        f", Python {sys.version.split()[0]})"
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="fastrot", description="Testing attitude estimators under fast rotation.")
-    parser.add_argument("--version", action="version", version=f"fastrot {__version__}")
+    parser.add_argument("--version", action="version", version=_versions())
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     _add_fmu_commands(subparsers)
     _add_run_commands(subparsers)

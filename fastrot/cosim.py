@@ -85,6 +85,8 @@ class RunResult:
     # order; it ends when the scenario leaves "recover" (or the run ends)
     recoveries: list[tuple[float, float | None, float]]
     true_gyro_scale: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    # how the plant was stepped: "C" (loop/jsbsim_plant.c on JSBSim's own objects) or "Python"
+    plant_stepping: str = "Python"
 
 
 class _LoopPhase(ctypes.Structure):
@@ -503,4 +505,5 @@ def simulate(
         shadow_names=shadow_names,
         recoveries=[(command, recovered, end_s if end is None else end) for command, recovered, end in recoveries],
         true_gyro_scale=np.asarray(sensors.true_gyro_scale, dtype=float).copy(),
+        plant_stepping="C" if getattr(plant, "native_arguments", None) is not None else "Python",
     )

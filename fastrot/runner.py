@@ -112,6 +112,7 @@ def run_scenario(
             reference = simulate(scenario, fly_on="truth", with_shadows=False)
             _save_series(out_dir / "reference_timeseries.npz", reference.series)
         metrics = compute_metrics(scenario, result, reference)
+        metrics["provenance"] = provenance(scenario, result.plant_stepping)
         metrics_path.write_text(json.dumps(metrics, indent=2) + "\n")
         if report:
             from fastrot.report import write_report
@@ -126,6 +127,47 @@ def run_scenario(
                                                 "passed": False}, indent=2) + "\n")
         raise
     return metrics
+
+
+def provenance(scenario: Scenario | None = None, plant_stepping: str | None = None) -> dict:
+    """What made a result: fastrot (and its commit, in a checkout), the estimator FMU's digest, the
+    libraries the numbers depend on, and how the plant was stepped."""
+    import hashlib
+    import platform
+    import subprocess
+    from importlib import metadata
+
+    from fastrot import __version__
+    from fastrot.fmu import build
+
+    def version(name: str) -> str | None:
+        try:
+            return metadata.version(name)
+        except metadata.PackageNotFoundError:
+            return None
+
+    checkout = Path(__file__).resolve().parent.parent
+    commit = None
+    if (checkout / ".git").exists():
+        try:
+            head = subprocess.run(["git", "-C", str(checkout), "rev-parse", "HEAD"], capture_output=True, text=True,
+                                  timeout=10)
+            changed = subprocess.run(["git", "-C", str(checkout), "status", "--porcelain", "--untracked-files=no"],
+                                     capture_output=True, text=True, timeout=10)
+            if head.returncode == 0:
+                commit = head.stdout.strip() + ("+changes" if changed.stdout.strip() else "")
+        except (OSError, subprocess.SubprocessError):
+            commit = None
+    fmu_path = (scenario.estimator_fmu if scenario is not None and scenario.estimator_fmu else None) or build(2)
+    record = {
+        "fastrot": __version__, "commit": commit,
+        "estimator_fmu": str(fmu_path), "estimator_fmu_sha256": hashlib.sha256(Path(fmu_path).read_bytes()).hexdigest(),
+        **{name: version(name) for name in ("jsbsim", "fmpy", "numpy", "pymavlink")},
+        "python": platform.python_version(), "platform": platform.platform(),
+    }
+    if plant_stepping is not None:
+        record["plant_stepping"] = plant_stepping
+    return record
 
 
 def _save_series(path: Path, series: dict) -> None:

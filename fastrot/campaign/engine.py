@@ -188,8 +188,10 @@ def _claim(out_dir: Path, campaign: Campaign, runs: int) -> None:
             raise CampaignError(f"--out {out_dir}: holds the results of another campaign "
                                 f"({held.get('name', 'unreadable campaign.json')}: other draws, seed or scenario); "
                                 "choose another folder")
+    from fastrot.runner import provenance
+
     temporary = out_dir / ".campaign.json.tmp"
-    temporary.write_text(json.dumps({**declared, "runs": runs}, indent=2) + "\n")
+    temporary.write_text(json.dumps({**declared, "runs": runs, "provenance": provenance()}, indent=2) + "\n")
     os.replace(temporary, stamp)
     (out_dir / "scenario.toml").write_text(campaign.scenario_text)
 

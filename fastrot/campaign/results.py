@@ -103,7 +103,8 @@ def make_row(spec, metrics: dict, wall_time_s: float, worker: str, attempts: int
     row["worst_threshold"] = verdicts[ratios.index(max(ratios))]["metric"] if ratios else None
     row.update(parameter_columns(spec.values))
     row["overrides"] = json.dumps(list(spec.overrides))
-    body = {key: value for key, value in metrics.items() if key not in ("thresholds", "overrides")}
+    # provenance is the campaign's (campaign.json), the same for every run of one machine
+    body = {key: value for key, value in metrics.items() if key not in ("thresholds", "overrides", "provenance")}
     row.update(flatten(body, "metric", {}))
     for verdict in verdicts:
         rule = next(kind for kind in ("max", "min", "equals", "max_metric") if kind in verdict)

@@ -202,3 +202,13 @@ def test_non_editable_install_builds_the_fmu_from_the_installed_package(tmp_path
                                capture_output=True, text=True, cwd=tmp_path, env=env, timeout=300)
     assert commanded.returncode == 0, commanded.stderr
     assert commanded.stdout.strip() == "(1.0, -0.5, 0.0)"  # the stick, clipped to the surfaces' range
+    # the scenarios and campaigns travelled too, and the campaign package: found by name, far from the checkout
+    listed = subprocess.run([str(environment / "bin" / "fastrot"), "list"], capture_output=True, text=True,
+                            cwd=tmp_path, env=env, timeout=120)
+    assert listed.returncode == 0, listed.stderr
+    assert "rolling_dive " in listed.stdout and "rolling_dive_envelope" in listed.stdout
+    loaded = subprocess.run([str(python), "-c", "from fastrot.campaign import load_campaign; from fastrot.catalog import resolve; "
+                             "c = load_campaign(resolve('rolling_dive_envelope', 'campaigns')); print(c.scenario_path)"],
+                            capture_output=True, text=True, cwd=tmp_path, env=env, timeout=120)
+    assert loaded.returncode == 0, loaded.stderr
+    assert str(environment) in loaded.stdout and "data/scenarios/rolling_dive.toml" in loaded.stdout

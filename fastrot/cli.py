@@ -53,7 +53,7 @@ def _run(arguments: argparse.Namespace) -> int:
     scenario = load_scenario(resolve(arguments.scenario), overrides=arguments.set, seed=arguments.seed)
     out_dir = arguments.out or f"runs/{scenario.name}"
     metrics = run_scenario(scenario, out_dir, live_url=arguments.mavlink, speed=arguments.speed,
-                           report=not arguments.no_plots)
+                           report=not arguments.no_plots, clear=arguments.force)
     print(summary_table([metrics]))
     print(f"run folder: {out_dir}")
     return 0 if metrics["passed"] else 1
@@ -191,6 +191,8 @@ def _add_run_commands(subparsers) -> None:
 
     run_parser = subparsers.add_parser("run", help="fly one scenario and write its run folder")
     run_parser.add_argument("scenario", help="a scenario file, or the name of a shipped one (fastrot list)")
+    run_parser.add_argument("--force", action="store_true",
+                            help="replace what an earlier run left in --out (a folder that is not empty is refused)")
     run_parser.add_argument("--no-plots", action="store_true",
                             help="write no plots and no summary.md (most of a short run's wall time)")
     run_parser.add_argument("--out", metavar="DIR", help="run folder (default runs/<scenario name>)")

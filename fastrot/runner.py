@@ -70,6 +70,38 @@ def _progress_bar(label: str):
     return show
 
 
+LOCK_NAME = ".fastrot-run.lock"
+
+
+def claim_folder(out_dir: Path, clear: bool):
+    """Hold `out_dir` for one run: an exclusive lock on a file in it (a second run into it is refused
+    while the first lives; the kernel drops the lock with the process, however it ends), and a
+    folder that holds nothing else, or whose contents `clear` removes first."""
+    import fcntl
+
+    if out_dir.exists() and not out_dir.is_dir():
+        raise UsageError(f"--out {out_dir}: exists and is not a folder")
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        handle = open(out_dir / LOCK_NAME, "a")
+    except OSError as error:
+        raise UsageError(f"--out {out_dir}: cannot write there: {error.strerror or error}") from None
+    try:
+        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        handle.close()
+        raise UsageError(f"--out {out_dir}: another fastrot run is writing this folder now") from None
+    held = sorted(path.name for path in out_dir.iterdir() if path.name != LOCK_NAME)
+    if held and not clear:
+        handle.close()
+        raise UsageError(f"--out {out_dir}: not empty (holds {', '.join(held[:3])}{', ...' if len(held) > 3 else ''}); "
+                         "give --force to replace what is there, or choose another folder")
+    for name in held:
+        path = out_dir / name
+        shutil.rmtree(path) if path.is_dir() and not path.is_symlink() else path.unlink()
+    return handle
+
+
 def run_scenario(
     scenario: Scenario,
     out_dir: str | Path,
@@ -77,12 +109,23 @@ def run_scenario(
     speed: float = 1.0,
     show_progress: bool = True,
     report: bool = True,
+    clear: bool = True,
 ) -> dict:
-    """Fly `scenario`, write its run folder `out_dir`, return the metrics."""
+    """Fly `scenario`, write its run folder `out_dir`, return the metrics. `clear`: replace what an
+    earlier run left in `out_dir` (else a folder that is not empty is refused)."""
+    out_dir = Path(out_dir)
+    lock = claim_folder(out_dir, clear)
+    try:
+        return _run_into(scenario, out_dir, live_url, speed, show_progress, report)
+    finally:
+        (out_dir / LOCK_NAME).unlink(missing_ok=True)
+        lock.close()
+
+
+def _run_into(scenario: Scenario, out_dir: Path, live_url: str | None, speed: float, show_progress: bool,
+              report: bool) -> dict:
     from fastrot import telemetry as mavlink
 
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     shutil.copyfile(scenario.path, out_dir / "scenario.toml")
 
     sinks = []

@@ -43,3 +43,34 @@ def test_a_run_by_name_without_plots_records_its_provenance(tmp_path, capsys):
     assert provenance["jsbsim"] and provenance["fmpy"] and provenance["numpy"]
     fmu = Path(provenance["estimator_fmu"])
     assert hashlib.sha256(fmu.read_bytes()).hexdigest() == provenance["estimator_fmu_sha256"]
+
+
+def test_a_used_out_folder_is_refused_unless_forced_and_then_holds_only_the_new_run(tmp_path, capsys):
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "reference_timeseries.npz").write_bytes(b"an earlier run's")
+    assert main(["run", "hand_launch", "--out", str(out), "--no-plots"]) == 2
+    error = capsys.readouterr().err.strip()
+    assert len(error.splitlines()) == 1 and "not empty" in error and "--force" in error
+    assert (out / "reference_timeseries.npz").read_bytes() == b"an earlier run's"  # refused: nothing touched
+    assert main(["run", "hand_launch", "--out", str(out), "--no-plots", "--force"]) == 0
+    assert not (out / "reference_timeseries.npz").exists()  # hand_launch flies no reference
+    assert sorted(path.name for path in out.iterdir()) == ["metrics.json", "scenario.toml", "sensors.csv",
+                                                           "telemetry.tlog", "timeseries.npz"]
+
+
+def test_a_second_run_into_a_folder_being_written_is_refused(tmp_path):
+    from fastrot.runner import UsageError, claim_folder
+
+    out = tmp_path / "run"
+    held = claim_folder(out, clear=False)
+    try:
+        second = subprocess.run([sys.executable, "-m", "fastrot", "run", "hand_launch", "--out", str(out), "--force"],
+                                capture_output=True, text=True, timeout=300)
+        assert second.returncode == 2
+        assert "another fastrot run is writing this folder" in second.stderr
+        with pytest.raises(UsageError, match="another fastrot run"):
+            claim_folder(out, clear=True)
+    finally:
+        held.close()
+    assert claim_folder(out, clear=False)  # free again once the first lets go

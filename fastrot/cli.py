@@ -251,12 +251,12 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     from fastrot.campaign.engine import CampaignError
     from fastrot.fmu import FmuBuildError
-    from fastrot.runner import UsageError
+    from fastrot.runner import RunWriteError, UsageError
 
     arguments = build_parser().parse_args(argv)
     try:
         return arguments.handler(arguments)
-    except FmuBuildError as error:
+    except (FmuBuildError, RunWriteError) as error:  # a build that failed, a run folder that could not be written
         print(f"fastrot: error: {error}", file=sys.stderr)
         return 1
     except (ScenarioError, UsageError, CampaignError) as error:

@@ -147,27 +147,38 @@ def _run_into(scenario: Scenario, out_dir: Path, live_url: str | None, speed: fl
         telemetry.close()
     if progress:
         sys.stderr.write("\n")
-    _save_series(out_dir / "timeseries.npz", result.series)
     metrics_path = out_dir / "metrics.json"
+    written: list[str] = []
+
+    def write(name: str, writer) -> None:
+        try:
+            write_atomically(out_dir / name, writer)
+        except OSError as error:  # a full disk, a file-size limit, a folder gone read-only
+            raise RunWriteError(out_dir, name, error, written, result) from None
+        written.append(name)
+
     try:
-        write_sensor_csv(out_dir / "sensors.csv", result.series)
+        write("timeseries.npz", lambda file: np.savez(file, **result.series))
+        write("sensors.csv", lambda file: write_sensor_csv(file, result.series))
         if scenario.truth_reference and result.status not in ("interrupted",):
             reference = simulate(scenario, fly_on="truth", with_shadows=False)
-            _save_series(out_dir / "reference_timeseries.npz", reference.series)
+            write("reference_timeseries.npz", lambda file: np.savez(file, **reference.series))
         metrics = compute_metrics(scenario, result, reference)
         metrics["provenance"] = provenance(scenario, result.plant_stepping)
-        metrics_path.write_text(json.dumps(metrics, indent=2) + "\n")
-        if report:
+        write("metrics.json", lambda file: file.write((json.dumps(metrics, indent=2) + "\n").encode()))
+        if report and result.steps > 1:  # a run that recorded nothing has nothing to plot
             from fastrot.report import write_report
 
-            write_report(out_dir, metrics)
+            try:
+                write_report(out_dir, metrics)
+            except OSError as error:
+                raise RunWriteError(out_dir, "the plots and summary.md", error, written, result) from None
     except KeyboardInterrupt as interrupt:  # Ctrl-C after the flight: its data is on disk; say so
         if not metrics_path.exists():
             reason = (f"interrupted ({str(interrupt) or 'Ctrl-C'}) after the flight ({result.status}: "
                       f"{result.reason}), before its metrics were computed; the flight is in timeseries.npz")
-            metrics_path.write_text(json.dumps({"status": "interrupted", "status_reason": reason,
-                                                "sim_time_s": result.sim_time_s, "wall_time_s": result.wall_time_s,
-                                                "passed": False}, indent=2) + "\n")
+            write_status(out_dir, {"status": "interrupted", "status_reason": reason, "sim_time_s": result.sim_time_s,
+                                   "wall_time_s": result.wall_time_s, "passed": False, "written": written})
         raise
     return metrics
 
@@ -213,8 +224,46 @@ def provenance(scenario: Scenario | None = None, plant_stepping: str | None = No
     return record
 
 
-def _save_series(path: Path, series: dict) -> None:
-    np.savez(path, **series)
+def write_atomically(path: Path, writer) -> None:
+    """`writer(file)` into a temporary file beside `path`, renamed into place when whole: a kill or a
+    full disk never leaves half a file under the real name (the temporary one is removed)."""
+    temporary = path.with_name(f".{path.name}.partial")
+    try:
+        with open(temporary, "wb") as file:
+            writer(file)
+        os.replace(temporary, path)
+    except BaseException:
+        temporary.unlink(missing_ok=True)
+        raise
+
+
+def write_status(out_dir: Path, status: dict) -> None:
+    """metrics.json saying why a run has no metrics, or, where even that cannot be written, a
+    status.txt of one line; a disk with no room at all keeps what was written before."""
+    try:
+        write_atomically(out_dir / "metrics.json", lambda file: file.write((json.dumps(status, indent=2) + "\n").encode()))
+    except OSError:
+        try:
+            (out_dir / "status.txt").write_text(f"{status['status']}: {status['status_reason']}\n")
+        except OSError:
+            pass
+
+
+class RunWriteError(OSError):
+    """A run folder that could not be written whole (the CLI prints it in one line and exits 1);
+    metrics.json, or status.txt, says what is missing."""
+
+    def __init__(self, out_dir: Path, name: str, error: OSError, written: list[str], result) -> None:
+        kept = ", ".join(written) if written else "nothing"
+        message = (f"--out {out_dir}: could not write {name}: {error.strerror or error}; "
+                   f"kept: {kept} (each file is whole or absent)")
+        super().__init__(message)
+        write_status(out_dir, {"status": "write_failed", "status_reason": message, "flight_status": result.status,
+                               "sim_time_s": result.sim_time_s, "wall_time_s": result.wall_time_s,
+                               "passed": False, "written": written})
+
+    def __str__(self) -> str:
+        return self.args[0]
 
 
 def _run_one(job: tuple[str, str, bool]) -> dict:

@@ -74,3 +74,24 @@ def test_a_second_run_into_a_folder_being_written_is_refused(tmp_path):
     finally:
         held.close()
     assert claim_folder(out, clear=False)  # free again once the first lets go
+
+
+def test_a_run_folder_that_cannot_be_written_whole_says_so_in_one_line_and_keeps_what_it_holds(tmp_path):
+    """A file-size limit (as a full disk would) stops timeseries.npz: one line, exit 1, no half file,
+    and a metrics.json that says what is missing."""
+    import resource
+
+    out = tmp_path / "run"
+    limit = 4 * 1024 * 1024  # above the recorder's tables, below hand_launch's 13 MB of series
+
+    def limited() -> None:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+
+    completed = subprocess.run([sys.executable, "-m", "fastrot", "run", "hand_launch", "--out", str(out)],
+                               capture_output=True, text=True, timeout=300, preexec_fn=limited)
+    assert completed.returncode == 1
+    error = completed.stderr.strip()
+    assert len(error.splitlines()) == 1 and "could not write timeseries.npz" in error and "Traceback" not in error
+    assert not (out / "timeseries.npz").exists() and not list(out.glob(".*.partial"))
+    status = json.loads((out / "metrics.json").read_text())
+    assert status["status"] == "write_failed" and status["flight_status"] == "completed" and not status["passed"]

@@ -95,6 +95,9 @@ def _suite_campaign(path: Path, out_root: Path, workers: int | None) -> bool:
     outcome = run_campaign(campaign, out_dir, campaign.runs or 20, workers=workers, dashboard=":0",
                            log=lambda text: None)
     summary = summarise(outcome.rows.values(), campaign)
+    if outcome.status == "write_failed":
+        print(f"fastrot: error: {outcome.reason}", file=sys.stderr)
+        return 1
     write_summary(out_dir, campaign, summary, outcome)
     print(campaign_line(campaign.name, summary))
     for verdict in summary["verdicts"]:
@@ -135,6 +138,9 @@ def _campaign(arguments: argparse.Namespace) -> int:
         print(f"fastrot: {campaign.name}: no run finished ({outcome.reason})", file=sys.stderr)
         return 130 if outcome.status == "interrupted" else 1
     summary = summarise(outcome.rows.values(), campaign)
+    if outcome.status == "write_failed":
+        print(f"fastrot: error: {outcome.reason}", file=sys.stderr)
+        return 1
     write_summary(out_dir, campaign, summary, outcome)
     print(campaign_line(campaign.name, summary))
     for verdict in summary["verdicts"]:

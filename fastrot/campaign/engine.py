@@ -42,7 +42,7 @@ class CampaignError(ValueError):
 class Outcome:
     rows: dict  # index -> row
     runs: int
-    status: str  # "completed" or "interrupted"
+    status: str  # "completed", "interrupted" or "write_failed"
     reason: str
 
 
@@ -158,13 +158,21 @@ def run_campaign(campaign: Campaign, out_dir: str | Path, runs: int, scheduler: 
             status = "interrupted"
             reason = (f"interrupted ({str(interrupt) or 'Ctrl-C'}) with {len(rows)} of {runs} runs done; "
                       "the same command flies the rest")
+        except OSError as error:  # the journal cannot grow: a full disk, a file-size limit
+            status = "write_failed"
+            reason = (f"--out {out_dir}: could not append a row to {journal.path.name}: {error.strerror or error}; "
+                      f"{len(rows)} of {runs} runs are kept there, and the same command flies the rest")
         finally:
             journal.close()
             client.close()
             if cluster is not None:
                 cluster.close()
     if rows:
-        write_parquet(out_dir, rows.values())
+        try:
+            write_parquet(out_dir, rows.values())
+        except OSError as error:
+            if status == "completed":
+                status, reason = "write_failed", f"--out {out_dir}: could not write results.parquet: {error.strerror}"
     return Outcome(rows=rows, runs=runs, status=status, reason=reason)
 
 

@@ -88,22 +88,31 @@ def _suite(arguments: argparse.Namespace) -> int:
 
 
 def _suite_campaign(path: Path, out_root: Path, workers: int | None) -> bool:
-    from fastrot.campaign import load_campaign, run_campaign, summarise, write_summary
+    from fastrot.campaign import load_campaign, run_campaign
 
     campaign = load_campaign(path)
     out_dir = out_root / campaign.name
     outcome = run_campaign(campaign, out_dir, campaign.runs or 20, workers=workers, dashboard=":0",
                            log=lambda text: None)
-    summary = summarise(outcome.rows.values(), campaign)
+    summary = _judge_campaign(campaign, out_dir, outcome)
+    return summary is not None and outcome.status == "completed" and summary["passed_all"]
+
+
+def _judge_campaign(campaign, out_dir: Path, outcome) -> dict | None:
+    """Summarise a finished (or stopped) campaign into its folder and print its line and failed
+    thresholds; None when its results could not be written (the reason printed)."""
+    from fastrot.campaign import summarise, write_summary
+
     if outcome.status == "write_failed":
         print(f"fastrot: error: {outcome.reason}", file=sys.stderr)
-        return 1
+        return None
+    summary = summarise(outcome.rows.values(), campaign)
     write_summary(out_dir, campaign, summary, outcome)
     print(campaign_line(campaign.name, summary))
     for verdict in summary["verdicts"]:
         if not verdict["passed"]:
             print(f"    failed: {verdict['threshold']} = {verdict['value']!r} (limit {verdict['limit']!r})")
-    return outcome.status == "completed" and summary["passed_all"]
+    return summary
 
 
 def _replay(arguments: argparse.Namespace) -> int:
@@ -118,10 +127,9 @@ def _replay(arguments: argparse.Namespace) -> int:
 
 
 def _campaign(arguments: argparse.Namespace) -> int:
-    from fastrot.campaign import load_campaign, run_campaign, summarise, write_summary
-    from fastrot.runner import UsageError
-
+    from fastrot.campaign import load_campaign, run_campaign
     from fastrot.catalog import resolve
+    from fastrot.runner import UsageError
 
     signal.signal(signal.SIGTERM, _interrupt)
     for option, value in (("--runs", arguments.runs), ("--workers", arguments.workers)):
@@ -137,15 +145,9 @@ def _campaign(arguments: argparse.Namespace) -> int:
     if not outcome.rows:
         print(f"fastrot: {campaign.name}: no run finished ({outcome.reason})", file=sys.stderr)
         return 130 if outcome.status == "interrupted" else 1
-    summary = summarise(outcome.rows.values(), campaign)
-    if outcome.status == "write_failed":
-        print(f"fastrot: error: {outcome.reason}", file=sys.stderr)
+    summary = _judge_campaign(campaign, out_dir, outcome)
+    if summary is None:
         return 1
-    write_summary(out_dir, campaign, summary, outcome)
-    print(campaign_line(campaign.name, summary))
-    for verdict in summary["verdicts"]:
-        if not verdict["passed"]:
-            print(f"    failed: {verdict['threshold']} = {verdict['value']!r} (limit {verdict['limit']!r})")
     print(f"campaign folder: {out_dir} (summary.md, results.parquet)")
     if outcome.status == "interrupted":
         print(f"fastrot: {outcome.reason}", file=sys.stderr)

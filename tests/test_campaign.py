@@ -146,19 +146,30 @@ def test_results_summary_and_plots(reference):
     assert summary["passed"] == sum(row["passed"] for row in local.rows.values())
 
 
-def test_killing_the_client_halfway_loses_and_duplicates_nothing(reference, tmp_path):
-    campaign, _, local = reference
-    out = tmp_path / "resumed"
+def start_campaign(campaign, out: Path, options: list[str], rows: int):
+    """`fastrot campaign` as a process of its own (its own session, so that it can be killed whole),
+    returned once its journal holds `rows` finished runs."""
     command = [sys.executable, "-m", "fastrot.cli", "campaign", str(campaign.path), "--out", str(out),
-               "--workers", "2", "--keep", "none", "--dashboard-address", ":0"]
+               "--keep", "none", *options]
     process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
     journal = out / "rows.jsonl"
     deadline = time.monotonic() + 240
     while time.monotonic() < deadline and process.poll() is None:
-        if journal.exists() and journal.read_bytes().count(b"\n") >= 4:
+        if journal.exists() and journal.read_bytes().count(b"\n") >= rows:
             break
         time.sleep(0.05)
     assert process.poll() is None, process.stderr.read().decode()
+    return process, command
+
+
+def journal_lines(out: Path) -> list[dict]:
+    return [json.loads(line) for line in (out / "rows.jsonl").read_text().splitlines()]
+
+
+def test_killing_the_client_halfway_loses_and_duplicates_nothing(reference, tmp_path):
+    campaign, _, local = reference
+    out = tmp_path / "resumed"
+    process, command = start_campaign(campaign, out, ["--workers", "2", "--dashboard-address", ":0"], rows=4)
     os.killpg(process.pid, signal.SIGKILL)  # the client and its cluster, at once
     process.wait()
     done = len(Journal(out).read())
@@ -166,7 +177,7 @@ def test_killing_the_client_halfway_loses_and_duplicates_nothing(reference, tmp_
     finished = subprocess.run(command, capture_output=True, text=True, timeout=600)
     assert finished.returncode in (0, 1), finished.stderr
     assert f"{done} of {RUNS} runs already in" in finished.stderr
-    lines = [json.loads(line) for line in journal.read_text().splitlines()]
+    lines = journal_lines(out)
     assert sorted(row["index"] for row in lines) == list(range(RUNS))  # none lost, none twice
     assert by_index(lines) == by_index(local.rows)
 
@@ -174,21 +185,12 @@ def test_killing_the_client_halfway_loses_and_duplicates_nothing(reference, tmp_
 def test_killing_a_worker_halfway_loses_and_duplicates_nothing(reference, cluster, tmp_path):
     campaign, _, local = reference
     out = tmp_path / "killed"
-    command = [sys.executable, "-m", "fastrot.cli", "campaign", str(campaign.path), "--out", str(out),
-               "--scheduler", cluster.address, "--keep", "none"]
-    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
-    journal = out / "rows.jsonl"
-    deadline = time.monotonic() + 240
-    while time.monotonic() < deadline and process.poll() is None:
-        if journal.exists() and journal.read_bytes().count(b"\n") >= 3:
-            break
-        time.sleep(0.05)
-    assert process.poll() is None, process.stderr.read().decode()
+    process, _ = start_campaign(campaign, out, ["--scheduler", cluster.address], rows=3)
     victim = next(iter(cluster.worker_pids().values()))
     os.kill(victim, signal.SIGKILL)  # mid-flight: both workers are busy until the last runs
     _, errors = process.communicate(timeout=600)
     assert process.returncode in (0, 1), errors.decode()
-    lines = [json.loads(line) for line in journal.read_text().splitlines()]
+    lines = journal_lines(out)
     assert sorted(row["index"] for row in lines) == list(range(RUNS))
     assert by_index(lines) == by_index(local.rows)
 
@@ -248,7 +250,7 @@ runs = 1
             time.sleep(0.05)
         output, errors = process.communicate(timeout=300)
         assert len(killed) == 2, errors.decode()
-        rows = [json.loads(line) for line in (out / "rows.jsonl").read_text().splitlines()]
+        rows = journal_lines(out)
         assert len(rows) == 1 and rows[0]["status"] == "error" and rows[0]["attempts"] == 2
         assert "its worker died twice" in rows[0]["status_reason"]
         assert process.returncode == 1  # the campaign (every run must pass) failed

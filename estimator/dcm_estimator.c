@@ -8,7 +8,7 @@
  *      the clock;
  *   2. initialise roll and pitch from the first usable accelerometer sample, yaw from the
  *      magnetometer (or from its first sample, if it comes later);
- *   3. spin rate |Omega| of the gain-corrected gyro Omega = gyroGain o gyro (no feedback terms:
+ *   3. spin rate |Omega| of the corrected gyro Omega = (I + X) diag(gyroGain) gyro (no feedback terms:
  *      feeding the feedback into the boost would be positive feedback);
  *   4. roll-pitch error e_rp = d_meas x d_est (accelerometer against the DCM's bottom row), or,
  *      while the accelerometer's down vectors scatter, or while calibrating with a "down" that is
@@ -27,6 +27,9 @@
  *      remembers which combinations of gains earlier rotations measured, and averages once a
  *      combination has been measured long enough (fastrot's addition, gyroCalibrationAxial;
  *      calibrate_gains);
+ *      and beyond the diagonal, the gyro's cross-axis terms from the centripetal compensation and
+ *      the feedback across the rotation axis, with a body-fixed accelerometer offset (fastrot's
+ *      addition, gyroCalibrationCrossAxis and accelOffsetEstimation; read_compensation);
  *   8. rotation update R <- R U(theta), theta = (Omega + omega_P + omega_I) h (Eq. 8 / Eq. 9 /
  *      exact), then renormalisation; the gyro part of theta carries the rate's trend over the
  *      step (see gyro_angle);
@@ -121,6 +124,23 @@
  * 0.078 %, 7 0.036 %, 8 0.054 %, 9 0.081 %; 5 averaged before the spin's entry had settled (0.151 %),
  * 10 and 12 too late (0.096 and 0.113 %); without it 0.149 %. */
 #define SETTLED_DECAY 8.0
+/* The units of the cross-axis calibration's unknowns (read_compensation), what they can be at power up: the MPU-6000's
+ * cross-axis sensitivity, +/-2 % (PS-MPU-6000A-00 rev. 3.4, table 6.1), and the accelerometer's
+ * offset from zeroing it on a board tilted by up to 2 deg, g sin(2 deg). */
+#define CROSS_AXIS_TOLERANCE 0.02
+#define ACCEL_OFFSET_TOLERANCE (STANDARD_GRAVITY * 0.0349)
+/* The estimated offset stays within this (m/s^2); the cross-axis terms within gyroGainLimit. */
+#define ACCEL_OFFSET_LIMIT (5.0 * ACCEL_OFFSET_TOLERANCE)
+/* A cross-axis reading is taken only while it is at most this many times what the remaining
+ * tolerances could give (cross_axis_bound): beyond it the loop has not caught up with the rotation (its start, a
+ * change of axis) or a reference is off. */
+#define CROSS_AXIS_GATE 3.0
+/* A direction whose reading would move the unknowns by less than this (h^T C h) is not taken. */
+#define MIN_CROSS_AXIS_SENSITIVITY 1e-12
+/* The feedback across the axis is read only while the references' error is within this (rad,
+ * about 3 deg; read_across_axis): the largest standing error the tolerances give, the cross-axis
+ * terms' 2.8 % of a column and the power-up tilt's 2 deg, is about that. */
+#define MAX_ACROSS_AXIS_ERROR 0.05
 
 /* ------------------------------------------------------------------------------------------ */
 /* Small vector helpers on double[3].                                                          */
@@ -306,6 +326,14 @@ void dcm_default_params(DcmParams *params) {
     params->gyroCalibrationBoost = 1;
     /* fastrot's addition (not in the seed or MatrixPilot): see calibrate_gains. */
     params->gyroCalibrationAxial = 1;
+    /* fastrot's additions (not in the seed or MatrixPilot): see read_compensation. Both are off by
+     * default (docs/findings.md): with the cross-axis terms calibrated the estimate holds the
+     * truth through a fast roll, and afterwards relaxes onto the accelerometer's power-up tilt,
+     * which the offset's estimate cannot yet take off (in flight the feedback across a roll axis
+     * carries body-fixed reference errors that are not the accelerometer's); on the flagship's
+     * own sensors that relaxation is within its dizziness bound less often than without. */
+    params->gyroCalibrationCrossAxis = 0;
+    params->accelOffsetEstimation = 0;
     params->gyroCalibrationMinRate = 50.0 * DCM_DEG;
     params->gyroGainLimit = 0.1;
     params->rotationUpdate = DCM_UPDATE_EXACT;
@@ -351,6 +379,8 @@ const char *dcm_invalid_parameter(const DcmParams *p) {
     if (!in_range(p->gyroCalibrationTau, 1e-9, 1e9)) return "gyroCalibrationTau";
     if (!is_switch(p->gyroCalibrationBoost)) return "gyroCalibrationBoost";
     if (!is_switch(p->gyroCalibrationAxial)) return "gyroCalibrationAxial";
+    if (!is_switch(p->gyroCalibrationCrossAxis)) return "gyroCalibrationCrossAxis";
+    if (!is_switch(p->accelOffsetEstimation)) return "accelOffsetEstimation";
     if (!in_range(p->gyroCalibrationMinRate, 0.0, 1e3)) return "gyroCalibrationMinRate";
     if (!in_range(p->gyroGainLimit, 0.0, 0.99)) return "gyroGainLimit";
     if (p->rotationUpdate < DCM_UPDATE_FIRST_ORDER || p->rotationUpdate > DCM_UPDATE_EXACT)
@@ -429,6 +459,11 @@ static void write_attitude_outputs(DcmState *state) {
     out->euler[1] = asin(clamp(-R[2][0], -1.0, 1.0));
     out->euler[2] = half_open_angle(atan2(R[1][0], R[0][0]));
     memcpy(out->gyroGain, state->gyroGain, sizeof out->gyroGain);
+    for (int i = 0; i < 3; ++i) {
+        for (int j = 0; j < 3; ++j)
+            out->gyroCorrection[i][j] = (i == j ? 1.0 : state->gyroCross[i][j]) * state->gyroGain[j];
+    }
+    memcpy(out->accelOffset, state->accelOffset, sizeof out->accelOffset);
     memcpy(out->gyroDrift, state->omegaI, sizeof out->gyroDrift);
 }
 
@@ -440,6 +475,7 @@ void dcm_reset(DcmState *state) {
         state->gyroGain[i] = 1.0;
         state->gainCovariance[i][i] = 1.0;
     }
+    for (int k = 0; k < 9; ++k) state->crossCovariance[k][k] = 1.0;
     state->out.gainBoost = 1.0;
     write_attitude_outputs(state);
 }
@@ -578,13 +614,15 @@ static int model_dominated(const DcmParams *p, const DcmInputs *in, const double
  * along the body x axis, turning at Omega and speeding up at dV/dt, the accelerometer feels the
  * specific force Omega x v + (dV/dt, 0, 0) - g (MatrixPilot's centripetal and forward
  * compensation). Returns 0 near free fall. */
-static int measured_down(const DcmState *state, const DcmInputs *in, const double omega[3], double down[3]) {
+static int measured_down(const DcmState *state, const DcmInputs *in, const double omega[3], double down[3],
+                         double *magnitude_out) {
     const double velocity[3] = {in->airspeed, 0.0, 0.0};
     double flight_acceleration[3];
     cross3(omega, velocity, flight_acceleration);
     flight_acceleration[0] += state->forwardAcceleration;
     for (int i = 0; i < 3; ++i) down[i] = -(in->accel[i] - flight_acceleration[i]);
     const double magnitude = norm3(down);
+    if (magnitude_out != NULL) *magnitude_out = magnitude;
     if (magnitude < FREE_FALL_ACCEL) return 0;
     scale3(down, 1.0 / magnitude);
     return 1;
@@ -785,7 +823,7 @@ static int set_heading(DcmState *state, const DcmParams *p, const DcmInputs *in,
 static int initialise(DcmState *state, const DcmParams *p, const DcmInputs *in,
                       const double omega_gyro[3]) {
     double down[3];
-    if (!measured_down(state, in, omega_gyro, down)) return 0;
+    if (!measured_down(state, in, omega_gyro, down, NULL)) return 0;
     const double roll = atan2(down[1], down[2]);
     const double pitch = atan2(-down[0], sqrt(down[1] * down[1] + down[2] * down[2]));
     dcm_from_euler(roll, pitch, 0.0, state->R);
@@ -798,6 +836,18 @@ static int initialise(DcmState *state, const DcmParams *p, const DcmInputs *in,
 /* ------------------------------------------------------------------------------------------ */
 /* Gyro integration.                                                                           */
 
+/* The raw gyro through the whole correction, (I + X) diag(gyroGain) raw: the gains on the
+ * diagonal, the cross-axis terms X (zero diagonal) after them. out may alias raw. */
+static void correct_gyro(const DcmState *state, const double raw[3], double out[3]) {
+    double scaled[3];
+    for (int i = 0; i < 3; ++i) scaled[i] = state->gyroGain[i] * raw[i];
+    for (int i = 0; i < 3; ++i) {
+        out[i] = scaled[i];
+        for (int j = 0; j < 3; ++j)
+            if (j != i) out[i] += state->gyroCross[i][j] * scaled[j];
+    }
+}
+
 /* The rotation the gyro reports over the step [t, t + h]: the sample at t extrapolated with the
  * trend since the previous sample, Omega h + 1/2 dOmega/dt h^2, exact for a rate that changes
  * linearly. Omega h alone over-rotates by 1/2 alpha h^2 per step while the rotation slows: a
@@ -806,6 +856,7 @@ static int initialise(DcmState *state, const DcmParams *p, const DcmInputs *in,
  * steady rate the trend is zero and the seed's analysis (theta = omega h) holds unchanged. The
  * current gains apply to both samples, so a gain update is not mistaken for an acceleration. */
 static void gyro_angle(DcmState *state, const DcmInputs *in, double h, double angle[3]) {
+    double rates[3];
     for (int i = 0; i < 3; ++i) {
         double rate = in->gyro[i];
         if (state->havePreviousGyro) {
@@ -816,8 +867,9 @@ static void gyro_angle(DcmState *state, const DcmInputs *in, double h, double an
             const double reach = elapsed > h ? h / elapsed : 1.0;
             rate += 0.5 * (in->gyro[i] - state->previousGyro[i]) * reach;
         }
-        angle[i] = state->gyroGain[i] * rate * h;
+        rates[i] = rate * h;
     }
+    correct_gyro(state, rates, angle);
     memcpy(state->previousGyro, in->gyro, sizeof state->previousGyro);
     state->previousGyroTime = state->time;
     state->havePreviousGyro = 1;
@@ -917,7 +969,15 @@ static void calibrate_gains(DcmState *state, const DcmParams *p, const double om
         const double possible = p->gyroGainLimit * sqrt(fmax(state->gainCovariance[i][i], 0.0));
         largest += a[i] * fmax(possible, MIN_GATED_GAIN_ERROR);
     }
-    const double y = along / spin_rate;
+    /* The cross-axis terms add n^T X n to the error along n. That is theirs (read_compensation),
+     * not the gains': it is added back, so that the gains read what they would with the gains
+     * alone. Otherwise what a roll's compensation learnt of the air's direction (see there) would
+     * move the gains a later rotation about a tilted axis calibrates. */
+    double y = along / spin_rate;
+    for (int i = 0; i < 3; ++i) {
+        for (int j = 0; j < 3; ++j)
+            if (j != i) y += omega_gyro[i] * state->gyroCross[i][j] * omega_gyro[j] / (spin_rate * spin_rate);
+    }
     /* Only while the proportional loop has caught up with the gyro. P along n is K theta (K =
      * boost kp), theta the error about n the references see, and in the loop's steady state
      * theta = |Omega| a . delta / K: the attitude error grows at |Omega| a . delta and the loop
@@ -984,6 +1044,188 @@ static void age_gain_information(DcmState *state, double h) {
     }
 }
 
+/* Eq. 7 beyond the diagonal: the gyro's cross-axis terms, and a body-fixed accelerometer offset b
+ * (the power-up tilt: the offsets zeroed while the board sat tilted). E = (I + X) D M - I is the
+ * correction's error (M the gyro's sensitivity matrix), so the corrected gyro is off by E Omega.
+ * In a sustained rotation about n, E n is seen twice, fixed in body axes and in proportion to the
+ * rate:
+ *  - in the centripetal compensation: Omega x (V, 0, 0) is off by (E Omega) x (V, 0, 0), so the
+ *    compensated accelerometer's y and z readings, less the gravity the estimate expects there,
+ *    are b + V e_x x (E Omega) (read_compensation). At 10 rad/s and 50 m/s a 2 % cross-axis term
+ *    is 10 m/s^2, a "down" 45 deg off that turns with the aircraft: the down vectors scatter over
+ *    a revolution and the reference falls back to the GPS. The air's own direction off body x
+ *    (angle of attack, sideslip) reads the same way, Omega x V (0, beta, alpha), and is learnt
+ *    with E: that keeps the compensation right, and the gains do not read it (calibrate_gains);
+ *  - in the feedback across n: the loop holds the part of E n across n as a standing attitude error
+ *    theta, with theta' = -e - P - Omega x theta (P = K theta), so that steady,
+ *    e = -(P + Omega x theta_ref), theta_ref = e_rp + e_yaw the error the references see; b adds
+ *    (d . n) n x b / |f| to theta_ref fixed in body axes (d the measured down, |f| the compensated
+ *    specific force; the part of d x b / |f| that turns with d is fixed in earth axes, where the
+ *    loop follows it), so -(P + Omega x theta_ref) / |Omega| = E n + (d . n) b / |f| across n
+ *    (read_across_axis).
+ * From one rotation axis the feedback tells only E n + (d . n) b / |f|, and from any number of axes a
+ * rotation of the gyro triad against the accelerometer's would stay unknown; the compensation
+ * weighs E by |Omega| V against b by 1, and so tells them apart. On a bench (no airspeed) only the
+ * feedback reads, and the gyro triad is aligned with the accelerometer's. Both readings are steps of one
+ * recursive least-squares estimate of the six cross-axis terms and the three offsets, each in
+ * units of its power-up tolerance (C = I before any rotation), scaled as calibrate_gains' (each
+ * reading's residual answers at the calibration rate r, C downdated at the same rate), so that
+ * what a rotation cannot tell apart is shared in proportion to those tolerances and a later
+ * rotation about another axis adds its own column to what C remembers; C fades over
+ * GAIN_MEMORY_TIME. A reading larger than the remaining tolerances could explain is not taken (a
+ * spin's angle of attack puts |Omega| V sin(alpha) into the compensation; a loop that has not
+ * caught up puts its transient into the feedback). (fastrot's addition, not in the seed or
+ * MatrixPilot.) */
+
+/* The cross-axis terms extend the axial calibration (calibrate_gains), which leaves the feedback
+ * across the axis to them; the seed's n_i P_i reads that feedback as gain error already. */
+static int cross_axis_on(const DcmParams *p) { return p->gyroCalibrationCrossAxis && p->gyroCalibrationAxial; }
+
+/* How many of the unknowns are estimated: the six cross-axis terms, and the offsets when asked
+ * (until then their part of C stays I and uncorrelated, so leaving it out changes nothing). */
+static int cross_axis_unknowns(const DcmParams *p) { return p->accelOffsetEstimation ? 9 : 6; }
+
+/* One scalar reading y = h . (normalised unknowns) of the residual: a step of r h along C h. */
+static void cross_axis_step(DcmState *state, const DcmParams *p, const double hv[9], double y, double rh) {
+    const int count = cross_axis_unknowns(p);
+    double Ch[9] = {0.0};
+    double hCh = 0.0;
+    for (int a = 0; a < count; ++a) {
+        for (int b = 0; b < count; ++b) Ch[a] += state->crossCovariance[a][b] * hv[b];
+        hCh += hv[a] * Ch[a];
+    }
+    if (!(hCh > MIN_CROSS_AXIS_SENSITIVITY)) return;
+    const double step = rh * y / hCh;
+    int m = 0;
+    for (int i = 0; i < 3; ++i) {
+        for (int j = 0; j < 3; ++j) {
+            if (j == i) continue;
+            state->gyroCross[i][j] = clamp(state->gyroCross[i][j] - step * CROSS_AXIS_TOLERANCE * Ch[m],
+                                           -p->gyroGainLimit, p->gyroGainLimit);
+            ++m;
+        }
+    }
+    for (int i = 0; i < 3; ++i) {
+        state->accelOffset[i] = clamp(state->accelOffset[i] + step * ACCEL_OFFSET_TOLERANCE * Ch[6 + i],
+                                      -ACCEL_OFFSET_LIMIT, ACCEL_OFFSET_LIMIT);
+    }
+    /* C stays symmetric: each pair is computed once */
+    const double downdate = fmin(rh, 0.5) / hCh;
+    for (int a = 0; a < count; ++a) {
+        for (int b = a; b < count; ++b) {
+            state->crossCovariance[a][b] -= downdate * Ch[a] * Ch[b];
+            state->crossCovariance[b][a] = state->crossCovariance[a][b];
+        }
+    }
+}
+
+/* The spread of each unknown, sqrt(C_aa), for the gate. */
+static void cross_axis_spread(const DcmState *state, const DcmParams *p, double spread[9]) {
+    for (int a = 0; a < 9; ++a)
+        spread[a] = a < cross_axis_unknowns(p) ? sqrt(fmax(state->crossCovariance[a][a], 0.0)) : 0.0;
+}
+
+/* The largest |h . s| the unknowns can still give, each within CROSS_AXIS_GATE spreads: the gate. */
+static double cross_axis_bound(const double spread[9], const double hv[9]) {
+    double bound = 0.0;
+    for (int a = 0; a < 9; ++a) bound += fabs(hv[a]) * spread[a];
+    return CROSS_AXIS_GATE * bound;
+}
+
+/* The compensated accelerometer's y and z against the gravity the estimate expects:
+ * b + V e_x x (E Omega), over |Omega| V. */
+static void read_compensation(DcmState *state, const DcmParams *p, const double omega_gyro[3],
+                              double spin_rate, double airspeed, const double down[3], double force,
+                              double rh) {
+    const double lever = spin_rate * airspeed;
+    if (!(lever > 0.0)) return;
+    const double cross_scale = cross_axis_on(p) ? CROSS_AXIS_TOLERANCE : 0.0;
+    const double offset_scale = p->accelOffsetEstimation ? ACCEL_OFFSET_TOLERANCE / lever : 0.0;
+    double n[3];
+    for (int i = 0; i < 3; ++i) n[i] = omega_gyro[i] / spin_rate;
+    for (int row = 1; row < 3; ++row) {
+        /* row y: b_y - V (E Omega)_z; row z: b_z + V (E Omega)_y */
+        const int other = row == 1 ? 2 : 1;
+        const double sign = row == 1 ? -1.0 : 1.0;
+        double hv[9] = {0.0};
+        int m = 0;
+        for (int i = 0; i < 3; ++i) {
+            for (int j = 0; j < 3; ++j) {
+                if (j == i) continue;
+                if (i == other) hv[m] = sign * cross_scale * n[j];
+                ++m;
+            }
+        }
+        hv[6 + row] = offset_scale;
+        const double y = (-force * down[row] + STANDARD_GRAVITY * state->R[2][row]) / lever;
+        double spread[9];
+        cross_axis_spread(state, p, spread);
+        if (fabs(y) > cross_axis_bound(spread, hv)) continue;
+        cross_axis_step(state, p, hv, y, rh);
+    }
+}
+
+/* 1 once the gains along the rotation axis have been measured long enough to average
+ * (calibrate_gains' a^T C a below `settled`): only then has the loop caught up with the rotation,
+ * and the feedback across the axis is the standing error read_across_axis reads, not the
+ * transient of the gains' own calibration. */
+static int along_axis_settled(const DcmState *state, const double omega_gyro[3], double spin_rate,
+                              double settled) {
+    double a[3], aCa = 0.0;
+    for (int i = 0; i < 3; ++i) a[i] = omega_gyro[i] * omega_gyro[i] / (spin_rate * spin_rate);
+    for (int i = 0; i < 3; ++i) aCa += a[i] * dot3(state->gainCovariance[i], a);
+    return aCa < settled;
+}
+
+/* The feedback across n: -(P + Omega x theta_ref) / |Omega| = E n + (d . n) b / |f|. */
+static void read_across_axis(DcmState *state, const DcmParams *p, const double omega_gyro[3],
+                             double spin_rate, const double feedback[3], const double theta_ref[3],
+                             const double down[3], double force, double rh) {
+    /* the steady state above is linear in theta: a larger error is a transient the loop is still
+     * removing (a gain not calibrated yet), not a standing one */
+    if (norm3(theta_ref) > MAX_ACROSS_AXIS_ERROR) return;
+    double n[3], z[3], turned[3];
+    for (int i = 0; i < 3; ++i) n[i] = omega_gyro[i] / spin_rate;
+    cross3(omega_gyro, theta_ref, turned);
+    for (int i = 0; i < 3; ++i) z[i] = -(feedback[i] + turned[i]) / spin_rate;
+    /* two unit vectors across n */
+    double u[2][3];
+    const int k = fabs(n[0]) < 0.6 ? 0 : (fabs(n[1]) < 0.6 ? 1 : 2);
+    const double e_k[3] = {k == 0, k == 1, k == 2};
+    cross3(n, e_k, u[0]);
+    scale3(u[0], 1.0 / norm3(u[0]));
+    cross3(n, u[0], u[1]);
+    const double cross_scale = cross_axis_on(p) ? CROSS_AXIS_TOLERANCE : 0.0;
+    const double offset_scale = p->accelOffsetEstimation ? ACCEL_OFFSET_TOLERANCE / force : 0.0;
+    const double d_n = dot3(down, n);
+    double spread[9];
+    cross_axis_spread(state, p, spread);
+    for (int row = 0; row < 2; ++row) {
+        const double *w = u[row];
+        /* E_ij (i != j) enters w . z as w_i n_j, b as (d . n) w . b / |f| */
+        double hv[9];
+        int m = 0;
+        for (int i = 0; i < 3; ++i) {
+            for (int j = 0; j < 3; ++j)
+                if (j != i) hv[m++] = cross_scale * w[i] * n[j];
+        }
+        for (int i = 0; i < 3; ++i) hv[6 + i] = offset_scale * d_n * w[i];
+        const double y = dot3(w, z);
+        if (fabs(y) > cross_axis_bound(spread, hv)) continue;
+        cross_axis_step(state, p, hv, y, rh);
+    }
+}
+
+/* The cross-axis terms' and offsets' C fades like the gains' (age_gain_information). */
+static void age_cross_axis_information(DcmState *state, const DcmParams *p, double h) {
+    const double fade = fmin(h / GAIN_MEMORY_TIME, 1.0);
+    const int count = cross_axis_unknowns(p);
+    for (int a = 0; a < count; ++a) {
+        for (int b = 0; b < count; ++b)
+            state->crossCovariance[a][b] += fade * ((a == b ? 1.0 : 0.0) - state->crossCovariance[a][b]);
+    }
+}
+
 /* ------------------------------------------------------------------------------------------ */
 /* The step.                                                                                   */
 
@@ -1003,8 +1245,12 @@ DcmStatus dcm_step(DcmState *state, const DcmParams *p, const DcmInputs *in, dou
 
     /* Spin rate from the gain-corrected gyro alone (issue 2; MatrixPilot does the same). */
     double omega_gyro[3];
-    for (int i = 0; i < 3; ++i) omega_gyro[i] = state->gyroGain[i] * in->gyro[i];
+    correct_gyro(state, in->gyro, omega_gyro);
     const double spin_rate = norm3(omega_gyro);
+    /* The accelerometer with its estimated offset taken off, for every use below. */
+    DcmInputs sample = *in;
+    for (int i = 0; i < 3; ++i) sample.accel[i] -= state->accelOffset[i];
+    in = &sample;
 
     const int new_mag_sample = !state->haveMagCount || in->magCount != state->lastMagCount;
     state->lastMagCount = in->magCount;
@@ -1036,7 +1282,7 @@ DcmStatus dcm_step(DcmState *state, const DcmParams *p, const DcmInputs *in, dou
     /* Roll-pitch error e_rp = d_meas x d_est (Eq. 1's feedback term, with d_est = R's bottom
      * row, the seed's rmat[6..8]). */
     double e_rp[3] = {0.0, 0.0, 0.0};
-    double down_measured[3];
+    double down_measured[3], force = 0.0;
     track_forward_acceleration(state, p, in, h);
     if (new_gps_fix) take_gps_fix(state, p, in);
     /* The GPS reference stands in for a scattered accelerometer (take_gps_fix), and, while Eq. 7
@@ -1050,7 +1296,8 @@ DcmStatus dcm_step(DcmState *state, const DcmParams *p, const DcmInputs *in, dou
     const int gps_reference = p->gpsAiding && state->haveGpsError && accel_off &&
                               state->time - state->gpsErrorTime <= GPS_REFERENCE_LIFETIME;
     if (gps_reference) times_transposed(state->R, state->gpsErrorEarth, e_rp); /* in body axes */
-    if (measured_down(state, in, omega_gyro, down_measured)) {
+    const int have_down = measured_down(state, in, omega_gyro, down_measured, &force);
+    if (have_down) {
         if (!gps_reference) cross3(down_measured, state->R[2], e_rp);
         double down_earth[3];
         times(state->R, down_measured, down_earth);
@@ -1113,6 +1360,7 @@ DcmStatus dcm_step(DcmState *state, const DcmParams *p, const DcmInputs *in, dou
      * spin axis, calibrates the yaw gain to 0.2 % (three_axis). With the GPS reference in use, P
      * is the whole of it again. */
     age_gain_information(state, h);
+    age_cross_axis_information(state, p, h);
     if (calibrating) {
         const int magnetometer_only = state->accelScattered && !gps_reference;
         double feedback[3];
@@ -1127,6 +1375,21 @@ DcmStatus dcm_step(DcmState *state, const DcmParams *p, const DcmInputs *in, dou
                             !magnetometer_only);
         } else {
             calibrate_gains_per_axis(state, p, omega_gyro, spin_rate, feedback, rate * h);
+        }
+        /* The cross-axis terms and the accelerometer's offset (read_compensation,
+         * read_across_axis): the feedback only with the accelerometer's own reference (the GPS
+         * reference is too old for an error that turns with the aircraft, the magnetometer's alone
+         * sees only the heading). */
+        if ((cross_axis_on(p) || p->accelOffsetEstimation) && have_down) {
+            read_compensation(state, p, omega_gyro, spin_rate, in->airspeed, down_measured, force,
+                              rate * h);
+            if (!state->accelScattered && !gps_reference &&
+                along_axis_settled(state, omega_gyro, spin_rate, settled)) {
+                double theta_ref[3];
+                for (int i = 0; i < 3; ++i) theta_ref[i] = e_rp[i] + e_yaw[i];
+                read_across_axis(state, p, omega_gyro, spin_rate, omega_P, theta_ref, down_measured,
+                                 force, rate * h);
+            }
         }
     }
 

@@ -38,6 +38,12 @@ typedef struct {
     int gyroCalibrationBoost;      /* calibrate faster at high rates, up to critical damping */
     int gyroCalibrationAxial;      /* Eq. 7 from the feedback along the rotation axis, as a least-squares
                                       step with memory (calibrate_gains); 0: the seed's n_i P_i */
+    int gyroCalibrationCrossAxis;  /* calibrate the whole gyro sensitivity matrix, its cross-axis
+                                      terms from the centripetal compensation and the feedback
+                                      across the rotation axis (read_compensation), with
+                                      gyroCalibrationAxial only; 0: the gains alone */
+    int accelOffsetEstimation;     /* estimate a body-fixed accelerometer offset (the power-up tilt)
+                                      over a rotation, with the cross-axis terms */
     double gyroCalibrationMinRate; /* rad/s                                      */
     double gyroGainLimit;          /* gains stay within 1 +/- limit              */
     int rotationUpdate;            /* DcmRotationUpdate                          */
@@ -67,7 +73,10 @@ typedef struct {
     double q[4];              /* (w, x, y, z), w >= 0, body -> NED                 */
     double euler[3];          /* roll, pitch, yaw (rad), aerospace ZYX              */
     double dcm[3][3];         /* R, row-major: dcm[i][j] = R_(i+1)(j+1)             */
-    double gyroGain[3];       /* multipliers applied to the raw gyro                */
+    double gyroGain[3];       /* multipliers applied to the raw gyro: gyroCorrection's diagonal */
+    double gyroCorrection[3][3]; /* the matrix applied to the raw gyro, row-major (calibrated:
+                                    the inverse of the gyro's sensitivity matrix)              */
+    double accelOffset[3];    /* m/s^2, estimated body-fixed offset taken off the accelerometer */
     double gyroDrift[3];      /* integral term omega_I, rad/s                       */
     double feedback[3];       /* proportional term omega_P, rad/s                   */
     double spinRate;          /* |gain-corrected gyro|, rad/s                       */
@@ -104,6 +113,11 @@ typedef struct {
     double gyroGain[3];
     double gainCovariance[3][3]; /* how well each combination of gain errors is known (I: not at
                                     all; see calibrate_gains)                                     */
+    double gyroCross[3][3];   /* X, zero diagonal: the correction is (I + X) diag(gyroGain)      */
+    double accelOffset[3];    /* m/s^2, taken off each accelerometer sample                       */
+    double crossCovariance[9][9]; /* how well X's six terms and the offset's three are known, in
+                                     units of their power-up tolerances (I: not at all; see
+                                     read_compensation)                                            */
     double omegaI[3];         /* integral feedback, rad/s                                         */
     double yawErrorEarth;     /* held heading error (sine form) about the earth vertical          */
     double previousGyro[3];   /* raw gyro of the last accepted sample, for the rate trend         */

@@ -71,6 +71,11 @@ def _switch(name, description):
     return Variable(name, "Boolean", "parameter", name, None, C_INT, description, start=True)
 
 
+def _switch_off(name, description):
+    """A Boolean parameter switching an extension that is measured but not on by default."""
+    return Variable(name, "Boolean", "parameter", name, None, C_INT, description, start=False)
+
+
 def _real_output(name, unit, description):
     return Variable(name, "Real", "output", name, None, C_DOUBLE, description, unit)
 
@@ -129,6 +134,15 @@ _PARAMETERS = [
             "error's rotation adds nothing, and spread them as a least-squares step that remembers which "
             "combinations of gains earlier rotations measured; off: the seed's n_i P_i per axis "
             "(fastrot's addition, not in the seed)"),
+    _switch_off("gyroCalibrationCrossAxis",
+            "Calibrate the whole gyro sensitivity matrix: besides the gains, its cross-axis terms, read from the "
+            "feedback across the rotation axis, where the loop holds the error of the column the rotation "
+            "excites as a standing attitude error; a least-squares step with memory, shared with "
+            "accelOffsetEstimation; with gyroCalibrationAxial only (fastrot's addition, not in the seed)"),
+    _switch_off("accelOffsetEstimation",
+            "Estimate a body-fixed accelerometer offset (the power-up tilt), which turns with the aircraft and "
+            "so shows across the rotation axis in a rotation, and take it off every accelerometer sample "
+            "(fastrot's addition, not in the seed)"),
     _real_parameter("gyroCalibrationMinRate", "rad/s", 50.0 * DEG, 0.0, 100.0,
                     "Spin rate above which the gains are calibrated"),
     _real_parameter("gyroGainLimit", "1", 0.1, 0.0, 0.5,
@@ -172,6 +186,12 @@ _OUTPUTS = [
     *_vector("euler", 3, "output", "Euler angles roll, pitch, yaw (aerospace ZYX)", "rad"),
     *_DCM,
     *_vector("gyroGain", 3, "output", "Gain applied to the raw gyro reading", "1"),
+    *[Variable(f"gyroCorrection[{row + 1},{column + 1}]", "Real", "output", "gyroCorrection", 3 * row + column,
+               C_DOUBLE, f"Matrix applied to the raw gyro (calibrated: the inverse of its sensitivity matrix), "
+               f"row {row + 1}, column {column + 1}; its diagonal is gyroGain", "1")
+      for row in range(3) for column in range(3)],
+    *_vector("accelOffset", 3, "output", "Estimated body-fixed accelerometer offset taken off each sample",
+             "m/s2"),
     *_vector("gyroDrift", 3, "output", "Integral feedback term omega_I", "rad/s"),
     *_vector("feedback", 3, "output", "Proportional feedback term omega_P", "rad/s"),
     _real_output("spinRate", "rad/s", "Magnitude of the gain-corrected gyro rate, without feedback"),

@@ -318,12 +318,17 @@ def plot_roll_pitch_trajectory(series: dict, path: Path) -> Path:
 
 
 def plot_gyro_gains(series: dict, truth: list[float] | None, path: Path) -> Path:
-    """The estimator's gyroGain per axis vs time; the truth 1/(1+s) dashed when known."""
+    """The estimator's gyroGain per axis vs time; the truth 1/(1+s) dashed when known. Runs that
+    recorded gyroCorrection get a fourth panel with its cross-axis terms (%) and, when estimated,
+    accelOffset (m/s^2, right-hand scale)."""
     stride = decimation_stride(len(series["time"]))
     time = decimate(series["time"], stride)
     gains = decimate(series["est_gyro_gain"], stride)
-    figure, axes = new_figure(3)
-    for column, axis in enumerate(axes):
+    cross = "est_gyro_correction" in series
+    figure, axes = new_figure(4 if cross else 3)
+    if cross:
+        plot_cross_axis_terms(axes[3], time, series, stride)
+    for column, axis in enumerate(axes[:3]):
         axis.plot(time, gains[:, column], color=AXIS_COLOURS[column], label="estimate")
         if truth is not None:
             axis.axhline(truth[column], color="k", linestyle="--", linewidth=0.9, label="truth 1/(1+s)")
@@ -332,6 +337,25 @@ def plot_gyro_gains(series: dict, truth: list[float] | None, path: Path) -> Path
     axes[0].set_title("Gyro gains")
     axes[0].legend(loc="lower right", fontsize=8)
     return finish_time_axes(figure, axes, series, path)
+
+
+def plot_cross_axis_terms(axis, time: np.ndarray, series: dict, stride: int) -> None:
+    """gyroCorrection's off-diagonal terms in % and, if it moved, accelOffset on a second scale."""
+    correction = decimate(series["est_gyro_correction"], stride).reshape(len(time), 3, 3)
+    for row in range(3):
+        for column in range(3):
+            if row != column:
+                axis.plot(time, 100.0 * correction[:, row, column], linewidth=0.9,
+                          label=f"{AXIS_NAMES[row]}{AXIS_NAMES[column]}")
+    axis.set_ylabel("gyroCorrection\ncross-axis, %")
+    axis.legend(loc="lower right", fontsize=7, ncol=6)
+    offset = series.get("est_accel_offset")
+    if offset is not None and np.any(offset != 0.0):
+        twin = axis.twinx()
+        offset = decimate(offset, stride)
+        for column in range(3):
+            twin.plot(time, offset[:, column], color=AXIS_COLOURS[column], linestyle=":", linewidth=1.0)
+        twin.set_ylabel("accelOffset, m/s² (dotted)")
 
 
 def plot_integrators(series: dict, path: Path) -> Path:

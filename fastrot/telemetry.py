@@ -16,8 +16,9 @@ controller tick is cheap). The messages of the noted rows are built a batch at a
 message type for all of its rows at once, from `required_columns(shadow_names)`: `truth_*` (the
 plant's truth), `sensor_*` (the sample the estimator got: gyro rad/s, accel m/s^2, mag uT,
 mag_count, airspeed m/s), `est_*` (the estimate: q (w, x, y, z), euler (roll, pitch, yaw), dcm,
-gyro_gain, gyro_drift (omega_I), spin_rate, gain_boost, error_roll_pitch, error_yaw,
-integrators_frozen, calibrating, rejected_samples), `control_*` (aileron, elevator, rudder in
+gyro_gain, gyro_correction (the matrix applied to the raw gyro), accel_offset, gyro_drift (omega_I),
+spin_rate, gain_boost, error_roll_pitch, error_yaw, integrators_frozen, calibrating,
+rejected_samples), `control_*` (aileron, elevator, rudder in
 [-1, 1]) and, for the first two shadows, `shadow__<name>__{euler, gyro_gain, gain_boost}`.
 
 Messages are MAVLink 2 of the ardupilotmega dialect, packed by fastrot.mavlink from pymavlink's
@@ -27,12 +28,13 @@ What goes where:
 
 - HEARTBEAT: armed and `MAV_STATE_ACTIVE` from `start` until `close`.
 - ATTITUDE, ATTITUDE_QUATERNION: the estimate; the rates are the gyro as the estimator corrects it,
-  gyro_gain * gyro + omega_I.
+  gyro_correction gyro + omega_I.
 - SIM_STATE: the truth (quaternion, Euler angles, specific force, body rates, position, NED velocity).
 - AHRS: omega_I, error_rp, error_yaw; `renorm_val` carries the orthonormality error of the
   estimate's DCM, max |R R^T - I| (0 for an exact rotation), since the estimator renormalises
   every step and reports no factor of its own; accel_weight is 0 (the DCM estimator has none).
-- NAMED_VALUE_FLOAT: `NAMED_VALUES` below (gyro gains, boost, spin rate, flags, rejections).
+- NAMED_VALUE_FLOAT: `NAMED_VALUES` below (gyro gains and cross-axis terms, accelerometer offset,
+  boost, spin rate, flags, rejections).
 - AHRS2 / AHRS3: the first and second shadow estimators (their names are announced as STATUSTEXT
   at the start); a shadow estimates attitude only, so the position fields carry the true position.
   AHRS3's v1..v3 are that shadow's gyro gains, v4 its gain boost.
@@ -154,8 +156,22 @@ NAMED_VALUES: tuple[tuple[str, str, int | None], ...] = (
     ("CALIB", "calibrating", None),
     ("REJECTED", "rejected_samples", None),
 )
+#: and, when the run recorded them (OPTIONAL_ESTIMATE_ATTRIBUTES), gyroCorrection's off-diagonal
+#: terms (row-major index into the 3 x 3 matrix) and accelOffset
+CALIBRATION_NAMED_VALUES: tuple[tuple[str, str, int | None], ...] = (
+    ("GCOR_XY", "gyro_correction", 1),
+    ("GCOR_XZ", "gyro_correction", 2),
+    ("GCOR_YX", "gyro_correction", 3),
+    ("GCOR_YZ", "gyro_correction", 5),
+    ("GCOR_ZX", "gyro_correction", 6),
+    ("GCOR_ZY", "gyro_correction", 7),
+    ("AOFS_X", "accel_offset", 0),
+    ("AOFS_Y", "accel_offset", 1),
+    ("AOFS_Z", "accel_offset", 2),
+)
 
-_NAMED_VALUE_FIELDS = tuple((name.encode("ascii"), attribute, axis) for name, attribute, axis in NAMED_VALUES)
+_NAMED_VALUE_FIELDS = tuple((name.encode("ascii"), attribute, axis)
+                            for name, attribute, axis in NAMED_VALUES + CALIBRATION_NAMED_VALUES)
 
 # Sensor scale factors for RAW_IMU, from the datasheets of the parts MatrixPilot-class boards carry:
 # MPU-6000 product specification rev. 3.4, tables 6.1/6.2: 16.4 LSB/(deg/s) at FS_SEL 3 (+/-2000 deg/s),
@@ -263,6 +279,8 @@ ESTIMATE_ATTRIBUTES = (
     "q", "euler", "dcm", "gyro_gain", "gyro_drift", "spin_rate", "gain_boost",
     "error_roll_pitch", "error_yaw", "integrators_frozen", "calibrating", "rejected_samples",
 )  # fmt: skip
+#: estimate columns used when recorded (runs of an FMU without them have none)
+OPTIONAL_ESTIMATE_ATTRIBUTES = ("gyro_correction", "accel_offset")
 TRUTH_ATTRIBUTES = ("dcm", "body_rate", "specific_force", "velocity_ned", "position_ned", "latitude", "longitude", "altitude")
 CONTROL_NAMES = ("aileron", "elevator", "rudder")
 _SHADOW_ATTRIBUTES = ("euler", "gyro_gain", "gain_boost")  # what AHRS2 / AHRS3 carry
@@ -307,8 +325,11 @@ class _Steps:
         return self[f"shadow__{self.shadow_names[index]}__{attribute}"]
 
     def estimated_rates(self) -> np.ndarray:
-        """The gyro as the estimator corrects it: gyro_gain * gyro + omega_I."""
-        return self["sensor_gyro"] * self["est_gyro_gain"] + self["est_gyro_drift"]
+        """The gyro as the estimator corrects it: gyro_correction gyro + omega_I."""
+        if "est_gyro_correction" not in self.columns:
+            return self["sensor_gyro"] * self["est_gyro_gain"] + self["est_gyro_drift"]
+        correction = self["est_gyro_correction"].reshape(-1, 3, 3)
+        return np.einsum("nij,nj->ni", correction, self["sensor_gyro"]) + self["est_gyro_drift"]
 
 
 class _ReportState:
@@ -421,9 +442,11 @@ def _ahrs3(steps: _Steps, state) -> list:
 def _named_values(steps: _Steps, state) -> list:
     messages = []
     for name, attribute, axis in _NAMED_VALUE_FIELDS:
+        if attribute in OPTIONAL_ESTIMATE_ATTRIBUTES and f"est_{attribute}" not in steps.columns:
+            continue
         values = steps[f"est_{attribute}"]
         messages.append({"time_boot_ms": steps.time_boot_ms, "name": name,
-                         "value": values if axis is None else values[:, axis]})
+                         "value": values if axis is None else values.reshape(len(values), -1)[:, axis]})
     return messages
 
 

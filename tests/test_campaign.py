@@ -265,6 +265,12 @@ def test_the_suite_flies_a_campaign_file_beside_scenarios(tmp_path, capsys):
     assert "hand_launch" in output and "short" in output and "4 runs" in output
     rows = Journal(tmp_path / "suite" / "short").read()
     assert sorted(rows) == [0, 1, 2, 3]
+    # --keep failures (the default): the failures' folders, written by their tasks, and the ten worst
+    # (here all four) after the last run; each folder's metrics are its row's
+    campaign = load_campaign(path)
+    for index, row in rows.items():
+        metrics = json.loads((tmp_path / "suite" / "short" / "runs" / f"run-{index:05d}" / "metrics.json").read_text())
+        assert comparable(make_row(campaign.run(index), metrics, 0.0, "")) == comparable(row)
     campaign_passed = sum(row["passed"] for row in rows.values()) >= 2  # its pass_rate_min is 0.5
     assert output.strip().splitlines()[-1] == f"{1 + campaign_passed} passed, {1 - campaign_passed} failed"
     assert status == (0 if campaign_passed else 1)

@@ -7,11 +7,13 @@ whose message names the file and the key that was wrong; the CLI prints it and e
 
 Layout (every table but `[scenario]` and `[[phases]]` is optional):
 
-    [scenario]      name, description, plant ("glider" | "turntable"), seed, imu_rate_hz,
-                    physics_rate_hz, controller_rate_hz, fly_on ("estimate" | "truth"),
+    [scenario]      name, description, plant ("glider" | "turntable"), seed, imu_rate_hz (at most
+                    8 kHz), physics_rate_hz (10 kHz), controller_rate_hz (1 kHz), fly_on ("estimate" | "truth"),
                     truth_reference (bool: also fly the controller on truth, for reference),
                     estimator_fmu (an FMI 2 FMU with DcmEstimator's interface to fly instead of
-                    the built one; a path relative to the scenario file)
+                    the built one; a path relative to the scenario file), max_recording_mb (the
+                    cap on what a run records, 2048 MB by default: a longer run is refused before it
+                    starts, with its estimated size)
     [glider]        keyword arguments of fastrot.glider.JSBSimGlider: initial = {...},
                     wind = { speed_mps, from_deg, down_mps }, turbulence = { model,
                     severity, wind_at_20ft_mps } (JSBSim's own wind and MIL-F-8785C
@@ -21,7 +23,7 @@ Layout (every table but `[scenario]` and `[[phases]]` is optional):
     [controller]    the configuration of fastrot.controller.Controller
     [estimator]     FMU parameters of the estimator the controller flies on (FMI names)
     [shadows]       name = { FMU parameter overrides on top of [estimator] }
-    [[phases]]      name, duration_s, mode ("manual" | "stabilize" | "recover"),
+    [[phases]]      name, duration_s (at most a day), mode ("manual" | "stabilize" | "recover"),
                     stick = [aileron, elevator, rudder], until = { signal, above | below },
                     fast_rotation (bool: a sustained fast rotation, measured for dizziness after it)
     [thresholds]    "metric.path" = { max = x } | { min = x } | { equals = v }
@@ -71,7 +73,15 @@ _SCENARIO_KEYS = {
     "fly_on": str,
     "truth_reference": bool,
     "estimator_fmu": str,
+    "max_recording_mb": (int, float),
 }
+
+# Plausible bounds: beyond them a value is a typo, and a run would never end or never fit.
+RATE_LIMITS_HZ = {"imu_rate_hz": 8000.0, "physics_rate_hz": 10000.0, "controller_rate_hz": 1000.0}  # MPU-6000: 8 kHz
+MAX_PHASE_S = 86400.0  # a phase of a day at most
+DEFAULT_MAX_RECORDING_MB = 2048.0  # the series a run keeps in memory and writes; --set scenario.max_recording_mb raises it
+# recorded bytes per IMU step: the truth, sensors and controls, and each estimator's outputs (upper bounds)
+_ROW_BYTES, _ESTIMATOR_ROW_BYTES = 512, 512
 _PHASE_KEYS = {
     "name": str,
     "duration_s": (int, float),
@@ -164,11 +174,8 @@ def load_scenario(path: str | Path, overrides: list[str] | None = None, seed: in
     if text is None:
         if not path.is_file():
             raise ScenarioError(f"{path}: no such scenario file")
-        text = path.read_text()
-    try:
-        raw = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as error:
-        raise ScenarioError(f"{path}: not valid TOML: {error}") from None
+        text = read_toml_text(path)
+    raw = parse_toml(path, text)
     for override in overrides or []:
         _apply_override(path, raw, override)
     if seed is not None:
@@ -176,6 +183,26 @@ def load_scenario(path: str | Path, overrides: list[str] | None = None, seed: in
     scenario = parse_scenario(path, raw)
     scenario.overrides = list(overrides or [])
     return scenario
+
+
+def read_toml_text(path: Path) -> str:
+    """A TOML file's text; TOML is UTF-8, and anything else is named as such."""
+    try:
+        return path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as error:
+        raise ScenarioError(f"{path}: not UTF-8 text (TOML files are UTF-8): byte {error.start} is "
+                            f"{error.object[error.start:error.start + 1]!r}") from None
+    except OSError as error:
+        raise ScenarioError(f"{path}: cannot be read: {error.strerror or error}") from None
+
+
+def parse_toml(path: Path, text: str) -> dict:
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as error:
+        raise ScenarioError(f"{path}: not valid TOML: {error}") from None
+    except RecursionError:
+        raise ScenarioError(f"{path}: not valid TOML: tables or arrays nested too deeply") from None
 
 
 def parse_scenario(path: Path, raw: dict) -> Scenario:
@@ -211,6 +238,8 @@ def parse_scenario(path: Path, raw: dict) -> Scenario:
     for key, rate in rates.items():
         if not (math.isfinite(rate) and rate > 0):
             raise fail(f"scenario.{key}", f"must be a positive rate, got {rate}")
+        if rate > RATE_LIMITS_HZ[key]:
+            raise fail(f"scenario.{key}", f"{rate:g} Hz is beyond the plausible {RATE_LIMITS_HZ[key]:g} Hz")
     for fast, slow in (("physics_rate_hz", "imu_rate_hz"), ("imu_rate_hz", "controller_rate_hz")):
         ratio = rates[fast] / rates[slow]
         if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
@@ -234,6 +263,10 @@ def parse_scenario(path: Path, raw: dict) -> Scenario:
     for name, overrides in shadows.items():
         if not isinstance(overrides, dict):
             raise fail(f"shadows.{name}", "must be a table of estimator parameters")
+    telemetry = raw.get("telemetry", {})
+    if set(telemetry) - {"rates"}:
+        raise fail(f"telemetry.{sorted(set(telemetry) - {'rates'})[0]}", "unknown key (expected rates)")
+    _check_recording_fits(head, rates["imu_rate_hz"], phases, len(shadows), bool(head.get("truth_reference")), fail)
     thresholds = [
         threshold
         for metric, rule in raw.get("thresholds", {}).items()
@@ -264,6 +297,20 @@ def parse_scenario(path: Path, raw: dict) -> Scenario:
     )
 
 
+def _check_recording_fits(head: dict, imu_rate_hz: float, phases: list, shadows: int, reference: bool, fail) -> None:
+    """Refuse, before anything flies, a run whose series would not fit the recording cap."""
+    cap_mb = head.get("max_recording_mb", DEFAULT_MAX_RECORDING_MB)
+    if not (math.isfinite(cap_mb) and cap_mb > 0):
+        raise fail("scenario.max_recording_mb", f"must be a positive number of megabytes, got {cap_mb}")
+    rows = sum(phase.duration_s for phase in phases) * imu_rate_hz + 1
+    size_mb = rows * (_ROW_BYTES + _ESTIMATOR_ROW_BYTES * (1 + shadows)) / 1e6
+    if reference:  # the truth-flown reference is recorded too, without the shadows
+        size_mb += rows * (_ROW_BYTES + _ESTIMATOR_ROW_BYTES) / 1e6
+    if size_mb > cap_mb:
+        raise fail("phases", f"the run would record about {size_mb:,.0f} MB, over the {cap_mb:g} MB cap "
+                             "(shorten the phases, or raise it with --set scenario.max_recording_mb=N)")
+
+
 def _check_types(table: dict, schema: dict, where: str, fail) -> None:
     for key, value in table.items():
         if key not in schema:
@@ -291,8 +338,8 @@ def _parse_phase(index: int, entry: Any, fail) -> Phase:
     if "duration_s" not in entry:
         raise fail(f"{where}.duration_s", "missing (a phase with an `until` condition still needs a time limit)")
     duration = float(entry["duration_s"])
-    if not (math.isfinite(duration) and duration > 0):
-        raise fail(f"{where}.duration_s", f"must be positive, got {duration}")
+    if not (math.isfinite(duration) and 0 < duration <= MAX_PHASE_S):
+        raise fail(f"{where}.duration_s", f"must be positive and at most {MAX_PHASE_S:g} s, got {duration}")
     mode = entry.get("mode", "stabilize")
     if mode not in MODES:
         raise fail(f"{where}.mode", f"{mode!r} is not one of {MODES}")
@@ -336,8 +383,8 @@ def _parse_thresholds(metric: str, rule: Any, fail) -> list[Threshold]:
     margin = rule.get("margin", 0.0)
     if "margin" in rule and "max_metric" not in rule:
         raise fail(f"{where}.margin", "only goes with max_metric")
-    if isinstance(margin, bool) or not isinstance(margin, (int, float)):
-        raise fail(f"{where}.margin", f"expected a number, got {margin!r}")
+    if isinstance(margin, bool) or not isinstance(margin, (int, float)) or not math.isfinite(margin):
+        raise fail(f"{where}.margin", f"expected a finite number, got {margin!r}")
     thresholds = []
     for kind, value in rule.items():
         if kind == "margin":
@@ -346,8 +393,9 @@ def _parse_thresholds(metric: str, rule: Any, fail) -> list[Threshold]:
             raise fail(f"{where}.{kind}", f"unknown rule (expected {usage})")
         if kind == "max_metric" and not isinstance(value, str):
             raise fail(f"{where}.{kind}", f"expected the dotted path of another metric, got {value!r}")
-        if kind in ("max", "min") and (isinstance(value, bool) or not isinstance(value, (int, float))):
-            raise fail(f"{where}.{kind}", f"expected a number, got {value!r}")
+        if kind in ("max", "min") and (isinstance(value, bool) or not isinstance(value, (int, float))
+                                       or not math.isfinite(value)):
+            raise fail(f"{where}.{kind}", f"expected a finite number, got {value!r}")
         thresholds.append(Threshold(metric=metric, kind=kind, value=value,
                                     margin=float(margin) if kind == "max_metric" else 0.0))
     return thresholds

@@ -153,6 +153,11 @@ def _validated(key: str, value, shape):
         if not isinstance(value, bool):
             raise ValueError(f"sensors.{key}: expected true or false, got {value!r}")
         return value
+    def flat(item):
+        return [leaf for part in item for leaf in flat(part)] if isinstance(item, (list, tuple)) else [item]
+
+    if any(isinstance(leaf, bool) for leaf in flat(value)):  # TOML's true is no number, though NumPy takes it as 1
+        raise ValueError(f"sensors.{key}: expected numbers, got true or false in {value!r}")
     try:
         array = np.asarray(value, dtype=float)
     except (TypeError, ValueError):

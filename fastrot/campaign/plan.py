@@ -40,7 +40,7 @@ from pathlib import Path
 from typing import Any
 
 from fastrot.campaign.draws import ENVELOPES, Draw, DrawError, check_same, draw_run, run_seed
-from fastrot.scenario import Scenario, ScenarioError, load_scenario
+from fastrot.scenario import Scenario, ScenarioError, load_scenario, parse_toml, read_toml_text
 
 _CAMPAIGN_KEYS = {"scenario", "name", "description", "seed", "runs", "envelope", "draws", "thresholds"}
 _PERCENTILE_RULE = re.compile(r"^p(\d{1,2}(?:\.\d+)?|100)_(max|min)$")
@@ -141,7 +141,7 @@ def is_campaign_file(path: str | Path) -> bool:
     """A campaign file: a [campaign] table that names its scenario, and no [scenario] of its own."""
     try:
         raw = tomllib.loads(Path(path).read_text())
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
+    except (OSError, UnicodeDecodeError, RecursionError, tomllib.TOMLDecodeError):
         return False
     return isinstance(raw.get("campaign"), dict) and "scenario" not in raw
 
@@ -151,10 +151,7 @@ def load_campaign(path: str | Path) -> Campaign:
     path = Path(path)
     if not path.is_file():
         raise ScenarioError(f"{path}: no such file")
-    try:
-        raw = tomllib.loads(path.read_text())
-    except (UnicodeDecodeError, tomllib.TOMLDecodeError) as error:
-        raise ScenarioError(f"{path}: not valid TOML: {error}") from None
+    raw = parse_toml(path, read_toml_text(path))
 
     def fail(key: str, message: str) -> ScenarioError:
         return ScenarioError(f"{path}: campaign.{key}: {message}" if key else f"{path}: campaign: {message}")

@@ -61,7 +61,7 @@ def _run(arguments: argparse.Namespace) -> int:
 
 def _suite(arguments: argparse.Namespace) -> int:
     from fastrot.campaign import is_campaign_file
-    from fastrot.runner import run_suite, summary_table, write_junit
+    from fastrot.runner import UsageError, run_suite, summary_table, write_junit
 
     from fastrot.catalog import resolve, shipped_folder
 
@@ -72,6 +72,8 @@ def _suite(arguments: argparse.Namespace) -> int:
         paths.extend(sorted(path.glob("*.toml")) if path.is_dir() else [path])
     if not paths:
         raise ScenarioError(f"no scenario files in {', '.join(names)}")
+    if arguments.junit and (Path(arguments.junit).is_dir() or not Path(arguments.junit).resolve().parent.is_dir()):
+        raise UsageError(f"--junit {arguments.junit}: not a file in an existing folder")  # before the suite flies
     campaigns = [path for path in paths if is_campaign_file(path)]
     scenarios = [path for path in paths if path not in campaigns]
     results = run_suite(scenarios, arguments.out, workers=arguments.jobs) if scenarios else []
@@ -119,10 +121,15 @@ def _replay(arguments: argparse.Namespace) -> int:
     from fastrot.runner import UsageError
     from fastrot.telemetry import replay
 
+    import zipfile
+
+    if not arguments.mavlink.strip():
+        raise UsageError("--mavlink: an empty URL (e.g. udpout:127.0.0.1:14550)")
     try:
         replay(arguments.run_dir, arguments.mavlink, speed=arguments.speed)
-    except (FileNotFoundError, ValueError) as error:  # a folder that is no run folder, a bad URL
-        raise UsageError(str(error)) from None
+    except (KeyError, ValueError, OSError, EOFError, zipfile.BadZipFile) as error:
+        # a folder that is no run folder, a truncated or incomplete timeseries.npz, a bad URL, a port in use
+        raise UsageError(f"replay {arguments.run_dir}: {error.args[0] if error.args else type(error).__name__}") from None
     return 0
 
 

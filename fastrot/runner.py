@@ -129,10 +129,12 @@ def _run_into(scenario: Scenario, out_dir: Path, live_url: str | None, speed: fl
     shutil.copyfile(scenario.path, out_dir / "scenario.toml")
 
     sinks = []
-    if live_url:
+    if live_url is not None:
+        if not live_url.strip():
+            raise UsageError("--mavlink: an empty URL (e.g. udpout:127.0.0.1:14550)")
         try:
             sinks.append(mavlink.open_live_sink(live_url, speed=speed))
-        except ValueError as error:
+        except (ValueError, OSError) as error:  # a bad URL; a host that does not resolve, a port in use
             raise UsageError(f"--mavlink {live_url} --speed {speed:g}: {error}") from None
     sinks.append(mavlink.TlogSink(out_dir / "telemetry.tlog"))
     try:

@@ -95,3 +95,58 @@ def test_a_run_folder_that_cannot_be_written_whole_says_so_in_one_line_and_keeps
     assert not (out / "timeseries.npz").exists() and not list(out.glob(".*.partial"))
     status = json.loads((out / "metrics.json").read_text())
     assert status["status"] == "write_failed" and status["flight_status"] == "completed" and not status["passed"]
+
+
+def _one_line_status_2(arguments, capsys, words):
+    assert main(arguments) == 2
+    error = capsys.readouterr().err.strip()
+    assert len(error.splitlines()) == 1 and words in error, error
+
+
+@pytest.mark.parametrize("url, words", [
+    ("udpout:no-such-host.invalid:14550", "no-such-host.invalid"),
+    ("", "an empty URL"),
+])
+def test_a_live_link_that_cannot_open_is_one_line_before_the_flight(tmp_path, capsys, url, words):
+    _one_line_status_2(["run", "hand_launch", "--out", str(tmp_path / "run"), "--mavlink", url], capsys, words)
+    assert not (tmp_path / "run" / "timeseries.npz").exists()
+
+
+def test_a_udpin_port_in_use_is_one_line(tmp_path, capsys):
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as taken:
+        taken.bind(("127.0.0.1", 0))
+        port = taken.getsockname()[1]
+        _one_line_status_2(["run", "hand_launch", "--out", str(tmp_path / "run"), "--mavlink",
+                            f"udpin:127.0.0.1:{port}"], capsys, "in use")
+
+
+@pytest.mark.parametrize("out", ["/dev/null", "/proc/fastrot/run", "FILE/under"])
+def test_an_out_folder_that_cannot_be_one_is_one_line(tmp_path, capsys, out):
+    (tmp_path / "FILE").write_text("a file")
+    out = out.replace("FILE", str(tmp_path / "FILE"))
+    _one_line_status_2(["run", "hand_launch", "--out", out], capsys, "--out")
+
+
+def test_a_junit_path_that_cannot_be_written_is_refused_before_the_suite(tmp_path, capsys):
+    _one_line_status_2(["suite", "hand_launch", "--out", str(tmp_path / "s"), "--junit", str(tmp_path)], capsys,
+                       "--junit")
+    assert not (tmp_path / "s").exists()  # nothing flew
+
+
+@pytest.mark.parametrize("damage", ["truncated", "no est_q"])
+def test_replaying_a_damaged_run_folder_is_one_line(tmp_path, capsys, damage):
+    import numpy as np
+
+    out = tmp_path / "run"
+    assert main(["run", "hand_launch", "--out", str(out), "--no-plots"]) == 0
+    capsys.readouterr()
+    npz = out / "timeseries.npz"
+    if damage == "truncated":
+        npz.write_bytes(npz.read_bytes()[:5000])
+    else:
+        with np.load(npz) as archive:
+            kept = {key: archive[key] for key in archive.files if key != "est_q"}
+        np.savez(npz, **kept)
+    _one_line_status_2(["replay", str(out), "--mavlink", "udpout:127.0.0.1:14551"], capsys, "replay")

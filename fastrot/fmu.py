@@ -155,8 +155,11 @@ def build(fmi_version: int = 2, output: str | os.PathLike | None = None) -> Path
     destination = Path(output)
     if destination.is_dir() or str(output).endswith(("/", os.sep)):
         destination = destination / f"{MODEL_IDENTIFIER}.fmu"
-    destination.parent.mkdir(parents=True, exist_ok=True)
-    shutil.copyfile(cached, destination)
+    try:
+        destination.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(cached, destination)
+    except OSError as error:  # a read-only folder, a full disk, /dev/full, a path under a file
+        raise FmuBuildError(f"--output {output}: cannot write the FMU there: {error.strerror or error}") from None
     return destination
 
 

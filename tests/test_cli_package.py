@@ -150,3 +150,10 @@ def test_replaying_a_damaged_run_folder_is_one_line(tmp_path, capsys, damage):
             kept = {key: archive[key] for key in archive.files if key != "est_q"}
         np.savez(npz, **kept)
     _one_line_status_2(["replay", str(out), "--mavlink", "udpout:127.0.0.1:14551"], capsys, "replay")
+
+
+@pytest.mark.parametrize("output", ["/dev/full", "/proc/fastrot/DcmEstimator.fmu"])
+def test_an_fmu_that_cannot_be_written_where_asked_is_one_line(capsys, output):
+    assert main(["fmu", "build", "--output", output]) == 1
+    error = capsys.readouterr().err.strip()
+    assert len(error.splitlines()) == 1 and "cannot write the FMU there" in error, error

@@ -71,8 +71,9 @@ TWO_AXES = [(2.0, (0.0, 0.0, 0.0)), (60.0, (RATE, 0.0, 0.0)), (5.0, (0.0, 0.0, 0
 def test_the_cross_axis_terms_of_both_rotated_columns_are_recovered_after_rolling_and_pitching():
     """A roll and then a pitch, on a bench (no airspeed: the feedback across the axis alone). Each
     rotation measures its own column of M^-1; the column of z, never rotated about, is left within
-    0.1 % of where it was (nothing measured it). Measured: within 0.065 % (columns x and y, diagonal
-    included); the gyro's gains alone (the switch off) leave the cross-axis terms at their full 1-2 %."""
+    0.1 % of where it was (nothing measured it; measured 0.01 %). Measured: within 0.061 % (columns
+    x and y, diagonal included); the gyro's gains alone (the switch off) leave the cross-axis terms
+    at their full 1-2 %."""
     result, _ = fly(TWO_AXES)
     error = correction_error_pct(result)
     for i, j in OFF_DIAGONAL:
@@ -92,7 +93,7 @@ def test_the_cross_axis_terms_of_both_rotated_columns_are_recovered_after_rollin
 
 
 def test_three_axes_recover_the_whole_matrix():
-    """Roll, pitch and yaw: every one of the six cross-axis terms within 0.1 % (measured 0.07 %)."""
+    """Roll, pitch and yaw: every one of the six cross-axis terms within 0.1 % (measured 0.061 %)."""
     segments = TWO_AXES + [(60.0, (0.0, 0.0, RATE)), (5.0, (0.0, 0.0, 0.0))]
     result, _ = fly(segments)
     error = correction_error_pct(result)
@@ -103,8 +104,8 @@ def test_the_centripetal_compensation_reads_the_cross_axis_terms_in_a_fast_roll(
     """Rolling at 500 deg/s at 50 m/s nose down (the flagship's roll), with 2 % of cross-axis terms
     in the roll column: omega x (V, 0, 0) is 10 m/s^2 off across the roll axis, a "down" that
     turns with the board. The compensation learns the column, within 0.1 % of M^-1 (measured
-    0.06 %), and from 10 s into the roll the attitude error is RMS below 0.5 deg (measured 0.22 deg,
-    at most 0.8 deg; the same gyro without its cross-axis terms 0.02-0.09 deg); with the gains alone
+    0.06 %), and from 10 s into the roll the attitude error is RMS below 0.5 deg (measured 0.15 deg,
+    at most 0.6 deg; the same gyro without its cross-axis terms 0.02-0.09 deg); with the gains alone
     it is 6.7 deg RMS (at most 8.8 deg)."""
     sensitivity = np.eye(3) + np.diag([0.05, -0.03, 0.04]) + np.array(
         [[0.0, 0.0, 0.0], [0.02, 0.0, 0.0], [-0.015, 0.0, 0.0]])
@@ -130,7 +131,7 @@ def test_a_known_accelerometer_offset_is_recovered_in_a_spin():
     """A perfect gyro on a board spinning at 250 deg/s about the vertical, its accelerometer 0.2 and
     -0.15 m/s^2 off across the spin axis (a power-up tilt of 1.2 and 0.9 deg): the offset turns
     with the board, and the feedback across the axis measures it. Recovered within 0.01 m/s^2
-    (measured 0.002); the offset along the axis is not observable and stays 0. Off (the default),
+    (measured 0.006); the offset along the axis is not observable and stays 0. Off (the default),
     nothing is estimated. With the cross-axis terms calibrated too, a bench cannot tell the offset
     from a rotation of the gyro triad against the accelerometer's, and the two share it by their
     tolerances (the offset takes about three quarters)."""

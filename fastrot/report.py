@@ -339,17 +339,31 @@ def plot_gyro_gains(series: dict, truth: list[float] | None, path: Path) -> Path
     return finish_time_axes(figure, axes, series, path)
 
 
+def cross_axis_source(series: dict) -> tuple[str, str]:
+    """(column prefix, label) of the estimator whose cross-axis terms to plot: the estimate's, or, when
+    it calibrates none (the switch is off by default), the first shadow that does."""
+    def calibrated(prefix):
+        correction = series.get(f"{prefix}gyro_correction")
+        return correction is not None and np.any(correction.reshape(len(correction), 9)[:, [1, 2, 3, 5, 6, 7]] != 0.0)
+    if not calibrated("est_"):
+        for name in shadow_names(series):
+            if calibrated(f"shadow__{name}__"):
+                return f"shadow__{name}__", f"shadow {name}"
+    return "est_", "estimate"
+
+
 def plot_cross_axis_terms(axis, time: np.ndarray, series: dict, stride: int) -> None:
     """gyroCorrection's off-diagonal terms in % and, if it moved, accelOffset on a second scale."""
-    correction = decimate(series["est_gyro_correction"], stride).reshape(len(time), 3, 3)
+    prefix, label = cross_axis_source(series)
+    correction = decimate(series[f"{prefix}gyro_correction"], stride).reshape(len(time), 3, 3)
     for row in range(3):
         for column in range(3):
             if row != column:
                 axis.plot(time, 100.0 * correction[:, row, column], linewidth=0.9,
-                          label=f"{AXIS_NAMES[row]}{AXIS_NAMES[column]}")
-    axis.set_ylabel("gyroCorrection\ncross-axis, %")
-    axis.legend(loc="lower right", fontsize=7, ncol=6)
-    offset = series.get("est_accel_offset")
+                          label="xyz"[row] + "xyz"[column])
+    axis.set_ylabel("cross-axis, %")
+    axis.legend(loc="lower right", fontsize=7, ncol=6, title=label, title_fontsize=7)
+    offset = series.get(f"{prefix}accel_offset")
     if offset is not None and np.any(offset != 0.0):
         twin = axis.twinx()
         offset = decimate(offset, stride)

@@ -35,7 +35,7 @@
  *      step (see gyro_angle);
  *   9. outputs.
  *
- * Frames (shared/CONVENTIONS.md): R maps body (FRD) vectors to earth (NED), so R's third row is
+ * Frames (docs/conventions.md): R maps body (FRD) vectors to earth (NED), so R's third row is
  * the earth "down" axis in body coordinates, and dR/dt = R [omega x] for the body rate omega.
  * A body-axis correction omega moves the estimated down vector d_est = R^T (0,0,1) as
  * d(d_est)/dt = d_est x omega; with omega = kp (d_meas x d_est) this is kp (d_meas - (d_meas.d_est)
@@ -51,7 +51,7 @@
 #define DCM_DEG (DCM_PI / 180.0)
 #define STANDARD_GRAVITY 9.80665 /* m/s^2 */
 
-/* Largest plausible sample (issue 2, "Bad input"): beyond these a reading is a sensor fault. */
+/* Largest plausible sample (the FMU's bad-input rules): beyond these a reading is a sensor fault. */
 #define MAX_GYRO_COMPONENT 100.0                  /* rad/s */
 #define MAX_ACCEL_NORM (50.0 * STANDARD_GRAVITY)  /* m/s^2 */
 
@@ -302,7 +302,7 @@ void dcm_default_params(DcmParams *params) {
     if (params == NULL) return;
     /* Seed, "Spinning Math": "For MatrixPilot, Kp is approximately equal to 0.15". */
     params->kpRollPitch = 0.15;
-    /* The integral gain of the seed's 78 RPM dizzy test (issue 2, Figures 1 vs 8). */
+    /* The integral gain of the seed's 78 RPM dizzy test (Figures 1 vs 8). */
     params->kiRollPitch = 0.0087;
     /* Seed, "Variable Proportional Feedback Gain": the yaw loop's proportional gain "of about
      * 0.15". */
@@ -311,7 +311,7 @@ void dcm_default_params(DcmParams *params) {
      * yaw loop has the same structure and drift sources. */
     params->kiYaw = 0.0087;
     params->dizzyProof = 1;
-    /* MatrixPilot and ArduPilot freeze the integrators at 20 deg/s (FIELD_NOTES); the seed's
+    /* MatrixPilot and ArduPilot freeze the integrators at 20 deg/s (their sources); the seed's
      * text says "around 10 degrees per second", which is PX4's port. */
     params->spinRateLimit = 20.0 * DCM_DEG;
     params->variableGain = 1;
@@ -319,7 +319,7 @@ void dcm_default_params(DcmParams *params) {
     params->gainBoostStart = 50.0 * DCM_DEG;
     params->gainBoostEnd = 500.0 * DCM_DEG;
     params->gyroCalibration = 1;
-    /* MatrixPilot's calibration constants (FIELD_NOTES): active above 50 deg/s, tau 10 s,
+    /* MatrixPilot's calibration constants (its source): active above 50 deg/s, tau 10 s,
      * gains within +/-10 % (the seed: "plus or minus 10 percent of the nominal calibration"). */
     params->gyroCalibrationTau = 10.0;
     /* fastrot's addition (not in the seed or MatrixPilot): see calibration_rate. */
@@ -955,7 +955,7 @@ static double calibration_rate(const DcmParams *p, double boost) {
  * stays within 0.1 % from 8.3 s of rotation on instead of 23.2 s (its wander had left the band
  * again). Without the loop's time constant (settled = e^-4 whatever r / K) the loops' pitch gain,
  * still settling from its overshoot, ended 0.12 % off (seed 5).
- * (fastrot's addition, not in the seed or MatrixPilot; found and measured by a helper.) */
+ * (fastrot's addition, not in the seed or MatrixPilot.) */
 static void calibrate_gains(DcmState *state, const DcmParams *p, const double omega_gyro[3],
                             double spin_rate, const double feedback[3], double rh, double settled,
                             int trusted) {
@@ -1243,7 +1243,7 @@ DcmStatus dcm_step(DcmState *state, const DcmParams *p, const DcmInputs *in, dou
         return DCM_WARNING_REJECTED;
     }
 
-    /* Spin rate from the gain-corrected gyro alone (issue 2; MatrixPilot does the same). */
+    /* Spin rate from the gain-corrected gyro alone (MatrixPilot does the same). */
     double omega_gyro[3];
     correct_gyro(state, in->gyro, omega_gyro);
     const double spin_rate = norm3(omega_gyro);

@@ -3,7 +3,7 @@
  * fast-rotation extensions of W. Premerlani, "Fast Rotations" (2011).
  *
  * Portable C99, no globals, no allocation: the caller owns one DcmParams, one DcmState and the
- * DcmInputs / DcmOutputs of each step. Frames and units follow shared/CONVENTIONS.md:
+ * DcmInputs / DcmOutputs of each step. Frames and units follow docs/conventions.md:
  * R maps body (FRD) vectors to earth (NED), rates in rad/s, specific force in m/s^2.
  */
 #ifndef FASTROT_DCM_ESTIMATOR_H

@@ -3,7 +3,7 @@
 Both modelDescription.xml files (FMI 2.0 and FMI 3.0) and the C value-reference table the glue
 reads (fmu_variables.h) are generated from VARIABLES by generate.py, so the two FMI versions and
 the binary can never disagree about a name, a value reference, a type, a unit, a start value or a
-range. Value references are the positions in VARIABLES; names follow ../shared/CONVENTIONS.md
+range. Value references are the positions in VARIABLES; names follow docs/conventions.md
 (structured names with 1-based indices, camelCase parameters). Each entry also names the field of
 the estimator core's struct (estimator/dcm_estimator.h) it maps onto: inputs onto DcmInputs,
 parameters onto DcmParams, outputs onto DcmOutputs, the time onto the FMU's own clock.

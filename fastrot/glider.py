@@ -94,6 +94,9 @@ def find_jsbsim_root(aircraft: str, package_dir: pathlib.Path | None = None) -> 
     source checkout it is the project root (`aircraft/` next to `fastrot/`). `package_dir` is the
     `fastrot` package folder, this module's own by default.
     """
+    if not aircraft or "/" in aircraft or "\\" in aircraft or aircraft.startswith("."):
+        # a name inside the aircraft folders, never a path to XML elsewhere
+        raise ValueError(f"aircraft {aircraft!r} is not the name of a model in the aircraft folders")
     package = pathlib.Path(__file__).resolve().parent if package_dir is None else pathlib.Path(package_dir)
     candidates = (package / "data", package.parent)
     for root in candidates:

@@ -42,12 +42,14 @@ from __future__ import annotations
 
 import copy
 import math
+import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 PLANTS = ("glider", "turntable")
+_NAME = re.compile(r"(?!\.)[A-Za-z0-9_.-]{1,100}")  # no separators, no leading dot (".", "..")
 MODES = ("manual", "stabilize", "recover")
 FLY_ON = ("estimate", "truth")
 
@@ -225,6 +227,8 @@ def parse_scenario(path: Path, raw: dict) -> Scenario:
     for required in ("name", "plant"):
         if required not in head:
             raise fail(f"scenario.{required}", "missing")
+    if not _NAME.fullmatch(head["name"]):  # it names the default run folder: a name, never a path
+        raise fail("scenario.name", f"{head['name']!r} is not a name (letters, digits, '_', '-', '.'; not a path)")
     plant = head["plant"]
     if plant not in PLANTS:
         raise fail("scenario.plant", f"{plant!r} is not one of {PLANTS}")

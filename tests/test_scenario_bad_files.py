@@ -29,6 +29,8 @@ CASES = {
     "an infinite margin": (BASE + '\n"attitude_error_deg.max" = { max_metric = "attitude_error_deg.max", margin = inf }\n',
                            "margin"),
     "a typo in [telemetry]": (BASE + "\n[telemetry]\nrate = { ATTITUDE = 1 }\n", "telemetry.rate"),
+    "a name that is a path": (mutated('name = "hand_launch"', 'name = "../../../../tmp/x"'), "scenario.name"),
+    "an aircraft that is a path": (mutated("[glider]\n", '[glider]\naircraft = "../../../../tmp/evil"\n'), "aircraft"),
 }
 
 

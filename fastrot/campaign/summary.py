@@ -113,6 +113,23 @@ def sensitivity(rows, limit: int = 8) -> list[dict]:
     return table[:limit]
 
 
+def categories(rows) -> list[dict]:
+    """The failure rate for each value of each drawn parameter that is not a number (a turbulence
+    model, a choice of names), and for each of a few distinct values of one that is (a stick's sign)."""
+    columns = sorted({column for row in rows for column in row if column.startswith("param.")})
+    table = []
+    for column in columns:
+        values = [row.get(column) for row in rows]
+        distinct = sorted({repr(value) for value in values})
+        if not 2 <= len(distinct) <= 6 or all(_number(value) for value in values) and len(distinct) > 3:
+            continue
+        for shown in distinct:
+            chosen = [row for row, value in zip(rows, values) if repr(value) == shown]
+            table.append({"parameter": column[len("param."):], "value": shown, "runs": len(chosen),
+                          "failed": sum(not row["passed"] for row in chosen) / len(chosen)})
+    return table
+
+
 def summarise(rows, campaign) -> dict:
     """The numbers summary.md shows, and the campaign's own verdicts."""
     rows = sorted(rows, key=lambda row: row["index"])
@@ -130,7 +147,8 @@ def summarise(rows, campaign) -> dict:
         "runs": runs, "passed": passed, "pass_rate": passed / runs if runs else None,
         "pass_rate_ci95": wilson_interval(passed, runs), "statuses": dict(statuses),
         "percentiles": percentile_table(rows, metrics), "failing_thresholds": failures.most_common(),
-        "worst": worst_rows(rows, 10), "sensitivity": sensitivity(rows), "verdicts": verdicts,
+        "worst": worst_rows(rows, 10), "sensitivity": sensitivity(rows), "categories": categories(rows),
+        "verdicts": verdicts,
         "passed_all": all(v["passed"] for v in verdicts), "limits": limits,
     }
 
@@ -196,6 +214,11 @@ def write_summary(out_dir: Path, campaign, summary: dict, outcome) -> Path:
                   for e in summary["sensitivity"]]
     else:
         lines.append("Too few measured runs to say.")
+    if summary["categories"]:
+        lines += ["", "The failure rate for each value of the parameters drawn from a few values:", "",
+                  "| parameter | value | runs | failed |", "|---|---|---|---|"]
+        lines += [f"| {e['parameter']} | {e['value']} | {e['runs']} | {100 * e['failed']:.0f} % |"
+                  for e in summary["categories"]]
     lines += ["", "Files: `results.parquet` (one row per run), `rows.jsonl` (the journal it is made from), "
               "`cdfs.png`, `sensitivity.png`, `runs/run-NNNNN/` (the kept run folders).", ""]
     lines += ["## Every run", "", "<details><summary>Each run's verdict and the command that flies it alone"

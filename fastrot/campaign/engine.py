@@ -123,7 +123,10 @@ def _client(scheduler: str | None, workers: int | None, dashboard: str):
     import logging
 
     # the embedded scheduler retries nothing itself: the client decides (one retry per run)
-    dask.config.set({"distributed.scheduler.allowed-failures": 0})
+    dask.config.set({"distributed.scheduler.allowed-failures": 0,
+                     # the workers' statistical profiler samples every thread's stack every 10 ms under
+                     # the GIL: a cost on every flight, for a dashboard page a campaign does not need
+                     "distributed.worker.profile.enabled": False})
     cluster = LocalCluster(n_workers=workers or os.cpu_count() or 1, threads_per_worker=1, processes=True,
                            dashboard_address=dashboard, silence_logs=logging.ERROR)
     return Client(cluster), cluster

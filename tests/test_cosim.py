@@ -316,8 +316,10 @@ def test_a_killed_run_leaves_its_data(tmp_path, signal_name):
     long_spin = TURNTABLE.replace("duration_s = 4.0", "duration_s = 3000.0")
     path = scenario_file(tmp_path, long_spin)
     out = tmp_path / "out"
+    # a test run started in the background inherits SIGINT as ignored: give the run Ctrl-C back
     process = subprocess.Popen([sys.executable, "-m", "fastrot.cli", "run", str(path), "--out", str(out)],
-                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                               preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         deadline = time.monotonic() + 60
         while not (out / "telemetry.tlog").exists() or (out / "telemetry.tlog").stat().st_size < 10_000:

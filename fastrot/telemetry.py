@@ -1063,7 +1063,7 @@ class TlogSink:
 
 class LiveSink:
     """A live MAVLink stream over UDP (`udpout:HOST:PORT` sends to a ground station listening there,
-    `udpin:HOST:PORT` listens and answers whoever sends to it), paced to the wall clock `speed`
+    `udpin:HOST:PORT` listens and answers the first ground station that sends to it), paced to the wall clock `speed`
     times faster than real time. Heartbeats go out on wall time from a background thread. Send
     errors and a missing listener are logged as warnings; the run goes on."""
 
@@ -1073,6 +1073,7 @@ class LiveSink:
     _POLL_INTERVAL_S = 0.05
     _RECOVERY_QUIET_S = 3.0  # with no listener every other UDP send fails: this long without error = back
     _GROUND_STATION_GRACE_S = 3.0  # udpin: how long a ground station may take to say hello
+    _PEER_SILENCE_S = 10.0  # udpin: how long the answered ground station may be silent before another is
     _MAX_LAG_S = 0.25  # further behind the wall clock than this, pacing restarts from now (no catch-up burst)
 
     def __init__(self, url: str, speed: float = 1.0) -> None:
@@ -1186,7 +1187,10 @@ class LiveSink:
             logger.warning("telemetry: %s at %s (%s); the run continues", reason, self.url, error)
 
     def _poll_ground_stations(self) -> None:
-        """Drain what ground stations send us; pymavlink remembers each sender as a destination."""
+        """Drain what ground stations send us, and answer the first of them only: pymavlink would send
+        the stream to every address that ever sent a datagram, which on a public bind is a reflector
+        (a few bytes from a forged address buy a stream of telemetry). Another sender is taken on only
+        once the first has been silent for _PEER_SILENCE_S (a ground station restarted on a new port)."""
         # under the lock: pymavlink's write iterates over the set of senders that recv() grows
         with self._lock:
             try:
@@ -1194,8 +1198,15 @@ class LiveSink:
                     pass
             except OSError as error:
                 logger.warning("telemetry: receiving on %s failed (%s); the run continues", self.url, error)
-            new_ground_stations = self._connection.clients - self._ground_stations
-            self._ground_stations = set(self._connection.clients)
+            heard = self._connection.clients_last_alive
+            peers = self._ground_stations
+            if not peers or time.time() - max(heard.get(peer, 0.0) for peer in peers) > self._PEER_SILENCE_S:
+                peers = {min(heard, key=heard.get)} if heard else set()  # the earliest heard that is still heard
+            self._connection.clients.intersection_update(peers)
+            for address in set(heard) - peers:
+                heard.pop(address)
+            new_ground_stations = peers - self._ground_stations
+            self._ground_stations = set(peers)
         for address in new_ground_stations:
             logger.info("telemetry: ground station %s:%d connected to %s", *address, self.url)
         if new_ground_stations:

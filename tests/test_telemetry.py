@@ -358,6 +358,38 @@ def test_live_udpin_answers_a_ground_station_that_calls_in():
         ground_station.close()
 
 
+def test_live_udpin_answers_its_first_ground_station_only():
+    """Datagrams from other senders get nothing back: a udpin listener is no reflector."""
+    import socket
+
+    port = free_udp_port()
+    telemetry = Telemetry([open_live_sink(f"udpin:127.0.0.1:{port}", speed=1.0)])
+    ground_station = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", dialect="ardupilotmega", source_system=255)
+    strangers = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(5)]
+    try:
+        ground_station.mav.heartbeat_send(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+        receive(ground_station, "HEARTBEAT", timeout_s=5.0)
+        for stranger in strangers:
+            stranger.bind(("127.0.0.1", 0))
+            stranger.settimeout(0.05)
+            stranger.sendto(b"\x07" * 7, ("127.0.0.1", port))
+        run_steps(telemetry, 300)  # 1.5 s of stream, heartbeats included
+        received = 0
+        for stranger in strangers:
+            try:
+                while stranger.recv(4096):
+                    received += 1
+            except OSError:  # timed out: nothing (more) came
+                pass
+        assert received == 0
+        assert receive(ground_station, "ATTITUDE") is not None  # the first one is still answered
+    finally:
+        telemetry.close()
+        ground_station.close()
+        for stranger in strangers:
+            stranger.close()
+
+
 @pytest.mark.parametrize("our_end, mavproxy_end", [("udpout", "udpin"), ("udpin", "udpout")])
 def test_mavproxy_detects_the_vehicle(tmp_path, our_end, mavproxy_end):
     port = free_udp_port()

@@ -43,6 +43,46 @@ SAMPLE_INPUTS_WITHOUT_GPS = SAMPLE_INPUTS[:10]
 COUNTER_INPUTS = ("magCount", "gpsCount")
 
 
+# What the co-simulation reads of any estimator FMU flown in DcmEstimator's place.
+REQUIRED_OUTPUTS = (*(f"q[{i}]" for i in range(1, 5)), *(f"dcm[{i},{j}]" for i in range(1, 4) for j in range(1, 4)),
+                    *(f"gyroGain[{i}]" for i in range(1, 4)))
+
+
+def check_estimator_fmu(path: Path) -> None:
+    """Refuse, with a ValueError naming what is wrong, a file that is not an FMI 2 co-simulation FMU
+    with this platform's binary and DcmEstimator's inputs and outputs (SAMPLE_INPUTS without the
+    GPS, magCount, REQUIRED_OUTPUTS). Checked once per file version."""
+    stat = Path(path).stat()
+    _check_estimator_fmu(str(Path(path).resolve()), stat.st_mtime_ns, stat.st_size)
+
+
+@functools.lru_cache(maxsize=32)
+def _check_estimator_fmu(path: str, modified_ns: int, size: int) -> None:
+    import zipfile
+
+    from fmpy import platform, read_model_description, sharedLibraryExtension
+
+    try:
+        with zipfile.ZipFile(path) as archive:
+            names = set(archive.namelist())
+        description = read_model_description(path)
+    except Exception as error:  # a damaged zip, no or a broken modelDescription.xml (fmpy raises plain Exceptions)
+        raise ValueError(f"not an FMU ({type(error).__name__}: {error})") from None
+    if not description.fmiVersion.startswith("2"):
+        raise ValueError(f"an FMI {description.fmiVersion} FMU; an estimator_fmu must be FMI 2")
+    if description.coSimulation is None:
+        raise ValueError("no co-simulation interface (an estimator_fmu steps itself)")
+    binary = f"binaries/{platform}/{description.coSimulation.modelIdentifier}{sharedLibraryExtension}"
+    if binary not in names:
+        raise ValueError(f"no binary for this platform ({binary})")
+    causality = {variable.name: variable.causality for variable in description.modelVariables}
+    for wanted_names, wanted in ((SAMPLE_INPUTS_WITHOUT_GPS + ("magCount",), "input"), (REQUIRED_OUTPUTS, "output")):
+        for name in wanted_names:
+            if causality.get(name) != wanted:
+                found = f"it is {causality[name]!r} there" if name in causality else "it has none"
+                raise ValueError(f"needs DcmEstimator's {wanted} {name!r}, and {found}")
+
+
 class EstimatorError(RuntimeError):
     """The FMU refused a call; the message carries the FMU's own log line."""
 

@@ -251,9 +251,15 @@ def parse_scenario(path: Path, raw: dict) -> Scenario:
 
     estimator_fmu = None
     if "estimator_fmu" in head:
+        from fastrot.estimator import check_estimator_fmu
+
         estimator_fmu = (path.parent / head["estimator_fmu"]).resolve()
         if not estimator_fmu.is_file():
             raise fail("scenario.estimator_fmu", f"no such FMU: {estimator_fmu}")
+        try:
+            check_estimator_fmu(estimator_fmu)
+        except ValueError as error:
+            raise fail("scenario.estimator_fmu", f"{estimator_fmu}: {error}") from None
 
     phases_raw = raw.get("phases")
     if not isinstance(phases_raw, list) or not phases_raw:

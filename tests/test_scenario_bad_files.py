@@ -68,3 +68,60 @@ def test_a_file_that_is_not_toml_is_one_line(tmp_path, capsys, content, words):
     assert main(["campaign", str(path), "--out", str(tmp_path / "campaign")]) == 2
     error = capsys.readouterr().err.strip()
     assert len(error.splitlines()) == 1 and words in error, error
+
+
+def _custom_fmu_scenario(tmp_path: Path, fmu_bytes: bytes) -> Path:
+    (tmp_path / "Mine.fmu").write_bytes(fmu_bytes)
+    path = tmp_path / "mine.toml"
+    path.write_text(mutated('plant = "glider"', 'plant = "glider"\nestimator_fmu = "Mine.fmu"'))
+    return path
+
+
+def _fmu_without(member_filter, replace=None) -> bytes:
+    """The built FMU with some members dropped, or one member's text changed."""
+    import io
+    import zipfile
+
+    from fastrot.fmu import build
+
+    buffer = io.BytesIO()
+    with zipfile.ZipFile(build(2)) as source, zipfile.ZipFile(buffer, "w") as target:
+        for item in source.infolist():
+            if member_filter(item.filename):
+                data = source.read(item.filename)
+                if replace and item.filename == "modelDescription.xml":
+                    data = data.replace(*replace)
+                target.writestr(item, data)
+    return buffer.getvalue()
+
+
+@pytest.mark.parametrize("damage, words", [
+    ("random bytes", "not an FMU"),
+    ("an empty zip", "not an FMU"),
+    ("no binaries", "no binary for this platform"),
+    ("truncated", "not an FMU"),
+    ("q[1] renamed", "'q[1]'"),
+])
+def test_a_custom_estimator_fmu_is_checked_against_the_contract_before_it_flies(tmp_path, capsys, damage, words):
+    from fastrot.fmu import build
+
+    whole = build(2).read_bytes()
+    content = {
+        "random bytes": bytes(range(256)) * 40,
+        "an empty zip": b"PK\x05\x06" + bytes(18),
+        "no binaries": _fmu_without(lambda name: not name.startswith("binaries/")),
+        "truncated": whole[: len(whole) // 2],
+        "q[1] renamed": _fmu_without(lambda name: True, (b'name="q[1]"', b'name="quat[1]"')),
+    }[damage]
+    path = _custom_fmu_scenario(tmp_path, content)
+    assert main(["run", str(path), "--out", str(tmp_path / "out")]) == 2
+    error = capsys.readouterr().err.strip()
+    assert len(error.splitlines()) == 1 and "estimator_fmu" in error and words in error, error
+
+
+def test_the_built_fmu_meets_the_contract(tmp_path):
+    from fastrot.fmu import build
+    from fastrot.scenario import load_scenario
+
+    path = _custom_fmu_scenario(tmp_path, build(2).read_bytes())
+    assert load_scenario(path).estimator_fmu == tmp_path / "Mine.fmu"

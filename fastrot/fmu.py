@@ -14,6 +14,7 @@ or inside the installed package (`pip install .` puts them under fastrot/csrc/).
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import functools
 import hashlib
@@ -148,7 +149,7 @@ def build(fmi_version: int = 2, output: str | os.PathLike | None = None) -> Path
                     + [glue / _GLUE_BY_VERSION[fmi_version]])
     key = _build_key(fmi_version, compiler, source_paths + [glue / name for name in _TABLE_FILES])
     cached = cache_directory() / "fmu" / f"fmi{fmi_version}-{key}" / f"{MODEL_IDENTIFIER}.fmu"
-    if not cached.is_file():
+    if not _cached(cached):
         _build_into(cached, fmi_version, compiler, source_paths, _load_generator(glue))
     if output is None:
         return cached
@@ -227,7 +228,7 @@ def _build_library(sources: list[Path], stem: str, what: str, include: list[str]
     compiler = _compiler()
     key = _build_key(2, [*compiler, *include, *link], sources)
     library = cache_directory() / stem.removeprefix("fastrot_") / key / f"lib{stem}{fmpy.sharedLibraryExtension}"
-    if library.is_file():
+    if _cached(library):
         return library
     library.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=library.parent) as staging:
@@ -239,16 +240,58 @@ def _build_library(sources: list[Path], stem: str, what: str, include: list[str]
     return library
 
 
+def _digest(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _cached(target: Path) -> bool:
+    """Whether `target` is a whole cached build: it matches the digest recorded beside it when it was
+    built. A truncated or overwritten file (a full disk, a kill, a stray write) would crash whoever
+    loads it (a truncated shared library with SIGBUS), so it is removed, to be built again."""
+    if not target.is_file():
+        return False
+    if _matches_digest(target):
+        return True
+    with _publishing(target):  # builders publish under the same lock: this is no half-published build
+        if target.is_file() and not _matches_digest(target):
+            for path in (target, _digest_path(target)):  # a process that has it loaded keeps its copy
+                path.unlink(missing_ok=True)
+    return _cached(target) if target.is_file() else False
+
+
+def _digest_path(target: Path) -> Path:
+    return target.with_name(target.name + ".sha256")
+
+
+def _matches_digest(target: Path) -> bool:
+    try:
+        return _digest_path(target).read_text().strip() == _digest(target)
+    except OSError:
+        return False
+
+
+@contextlib.contextmanager
+def _publishing(target: Path):
+    import fcntl
+
+    with open(target.parent / ".publish.lock", "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        yield
+
+
 def _publish(built: Path, target: Path) -> None:
     """Put a finished build at `target` unless a parallel builder got there first. Builds of one key
     are the same, and a process that has loaded the first one must never see it replaced: fmpy
     would unpack the new file for its next instance, and EstimatorBank refuses instances of two
     binaries (two `fastrot run` started together after a source change did exactly that). A hard
     link is created atomically or not at all."""
-    try:
+    with _publishing(target):
+        if target.exists():
+            return  # a parallel builder got there first
+        digest = built.with_name(built.name + ".sha256")
+        digest.write_text(_digest(built) + "\n")
+        os.replace(digest, _digest_path(target))  # before the build itself: whole once seen
         os.link(built, target)
-    except FileExistsError:
-        pass
 
 
 def _build_into(target: Path, fmi_version: int, compiler: list[str], source_paths: list[Path], generator) -> None:

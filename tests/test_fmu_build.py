@@ -1,6 +1,7 @@
 """Building the DcmEstimator FMU: valid descriptions, the cache, the `fastrot fmu build` command,
 a missing compiler, `fmpy compile` from the shipped sources, and `pip install .` (slow)."""
 
+import hashlib
 import os
 import shutil
 import subprocess
@@ -212,3 +213,24 @@ def test_non_editable_install_builds_the_fmu_from_the_installed_package(tmp_path
                             capture_output=True, text=True, cwd=tmp_path, env=env, timeout=120)
     assert loaded.returncode == 0, loaded.stderr
     assert str(environment) in loaded.stdout and "data/scenarios/rolling_dive.toml" in loaded.stdout
+
+
+def test_a_damaged_cached_build_is_built_again_not_loaded(tmp_path):
+    """A truncated shared library (SIGBUS when loaded) or a garbage FMU in the cache is found by its
+    recorded digest and rebuilt; the run never sees it."""
+    env = {**os.environ, "FASTROT_CACHE_DIR": str(tmp_path / "cache")}
+    script = ("from fastrot import fmu; from fastrot.sensors import SensorModel, ideal_config; from fastrot.plant import Truth; "
+              "print(fmu.build(2)); print(fmu.build_sensor_library()); "
+              "print(SensorModel(ideal_config(), seed=1, imu_rate_hz=200.0).sample(Truth()).accel[2])")
+    first = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=300)
+    assert first.returncode == 0, first.stderr
+    fmu_path, library, _ = first.stdout.split()
+    Path(library).write_bytes(Path(library).read_bytes()[:4096])  # a build cut short
+    Path(fmu_path).write_bytes(b"not a zip at all")
+    second = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=300)
+    assert second.returncode == 0, second.stderr
+    assert second.stdout.split() == first.stdout.split()  # the same paths, whole again, and the same reading
+    assert validate_fmu(fmu_path) == []
+    for path in (fmu_path, library):
+        recorded = Path(path + ".sha256").read_text().strip()
+        assert recorded == hashlib.sha256(Path(path).read_bytes()).hexdigest()

@@ -84,7 +84,9 @@ def test_a_parallel_build_never_replaces_the_cached_fmu(private_sources, monkeyp
     # a second builder that started before the first one finished, and finishes now
     monkeypatch.setattr(Path, "is_file", lambda self: False if self == first else os.path.isfile(self))
     assert fmu.build(2) == first
-    assert first.stat().st_ino == inode and sorted(p.name for p in first.parent.iterdir()) == [first.name]
+    # the same file, and nothing left of the second build: beside the FMU only its digest and the publish lock
+    assert first.stat().st_ino == inode
+    assert sorted(p.name for p in first.parent.iterdir()) == [".publish.lock", first.name, f"{first.name}.sha256"]
 
 
 def test_build_output_path_and_directory(tmp_path):

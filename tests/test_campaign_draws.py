@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from scipy.stats import truncnorm
 
-from fastrot.campaign.draws import ENVELOPES, Draw, DrawError, draw_run, run_seed
+from fastrot.campaign.draws import ENVELOPES, Draw, draw_run, run_seed
 from fastrot.campaign.plan import load_campaign, toml_value
 from fastrot.cli import main
 from fastrot.scenario import ScenarioError

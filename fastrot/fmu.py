@@ -117,11 +117,27 @@ def _fmi_header_directory() -> Path:
 
 
 def cache_directory() -> Path:
-    """Where built FMUs are kept: $FASTROT_CACHE_DIR, else the user's cache directory."""
+    """Where built FMUs are kept: $FASTROT_CACHE_DIR, else the user's cache directory; where that
+    cannot be written (a read-only home), a temporary one for this process, said once on stderr."""
     if os.environ.get("FASTROT_CACHE_DIR"):
-        return Path(os.environ["FASTROT_CACHE_DIR"])
-    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
-    return Path(base) / "fastrot"
+        wanted = Path(os.environ["FASTROT_CACHE_DIR"])
+    else:
+        wanted = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "fastrot"
+    return _writable_cache(wanted)
+
+
+@functools.lru_cache(maxsize=None)
+def _writable_cache(wanted: Path) -> Path:
+    try:
+        wanted.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=wanted):
+            pass
+        return wanted
+    except OSError as error:
+        fallback = Path(tempfile.mkdtemp(prefix="fastrot-cache-"))
+        print(f"fastrot: warning: the build cache {wanted} cannot be written ({error.strerror or error}); "
+              f"building into {fallback} for this run", file=sys.stderr)
+        return fallback
 
 
 def _platform_directory(fmi_version: int) -> str:

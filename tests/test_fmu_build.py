@@ -236,3 +236,14 @@ def test_a_damaged_cached_build_is_built_again_not_loaded(tmp_path):
     for path in (fmu_path, library):
         recorded = Path(path + ".sha256").read_text().strip()
         assert recorded == hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def test_a_cache_that_cannot_be_written_falls_back_to_a_temporary_one_with_a_warning(tmp_path):
+    env = {key: value for key, value in os.environ.items() if key != "FASTROT_CACHE_DIR"}
+    env["XDG_CACHE_HOME"] = "/proc/fastrot-cannot-be-here"  # not writable, even by root
+    completed = subprocess.run([sys.executable, "-m", "fastrot", "fmu", "build", "--output", str(tmp_path / "x.fmu")],
+                               capture_output=True, text=True, env=env, timeout=300)
+    assert completed.returncode == 0, completed.stderr
+    assert "the build cache /proc/fastrot-cannot-be-here/fastrot cannot be written" in completed.stderr
+    assert "Traceback" not in completed.stderr
+    assert validate_fmu(str(tmp_path / "x.fmu")) == []

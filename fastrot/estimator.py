@@ -18,6 +18,7 @@ import collections
 import ctypes
 import functools
 import numbers
+import os
 import re
 import shutil
 import tempfile
@@ -130,13 +131,41 @@ def _unpacked(fmu_path: Path):
     return _unpack(str(fmu_path), status.st_mtime_ns, status.st_size)
 
 
+EXTRACTION_PREFIX = "fastrot-fmu-"
+_OWNER_FILE = "owner.pid"  # the process an extraction folder belongs to
+
+
 @functools.lru_cache(maxsize=None)
 def _unpack(fmu_path: str, modified_ns: int, size: int):
     # modified_ns and size only key the cache: a rebuilt FMU at the same path is unpacked afresh.
-    directory = tempfile.mkdtemp(prefix="fastrot-fmu-")
+    if not _unpack.cache_info().currsize:
+        remove_stale_extractions()
+    directory = tempfile.mkdtemp(prefix=EXTRACTION_PREFIX)
+    Path(directory, _OWNER_FILE).write_text(f"{os.getpid()}\n")
     atexit.register(shutil.rmtree, directory, True)
     extract(fmu_path, unzipdir=directory)
     return directory, read_model_description(directory)
+
+
+def remove_stale_extractions(folder: str | None = None) -> list[str]:
+    """Remove the FMU extraction folders whose owner process is gone (a process killed outright never
+    ran its clean-up); a folder whose owner lives, or that names none yet, is never touched."""
+    removed = []
+    for directory in Path(folder or tempfile.gettempdir()).glob(f"{EXTRACTION_PREFIX}*"):
+        try:
+            owner = int((directory / _OWNER_FILE).read_text())
+        except (OSError, ValueError):
+            continue  # being made right now, or not ours to judge
+        try:
+            os.kill(owner, 0)
+            continue  # alive (or a process that took its number): keep
+        except ProcessLookupError:
+            pass
+        except PermissionError:
+            continue  # another user's live process
+        shutil.rmtree(directory, ignore_errors=True)
+        removed.append(str(directory))
+    return removed
 
 
 def _output_layout(description):

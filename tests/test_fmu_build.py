@@ -247,3 +247,19 @@ def test_a_cache_that_cannot_be_written_falls_back_to_a_temporary_one_with_a_war
     assert "the build cache /proc/fastrot-cannot-be-here/fastrot cannot be written" in completed.stderr
     assert "Traceback" not in completed.stderr
     assert validate_fmu(str(tmp_path / "x.fmu")) == []
+
+
+def test_extraction_folders_of_dead_processes_are_removed_and_live_ones_kept(tmp_path):
+    """A process killed outright leaves its FMU extraction folder behind; the next process removes it,
+    and never one whose owner still runs."""
+    from fastrot.estimator import EXTRACTION_PREFIX, remove_stale_extractions
+
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    stale, live, unowned = (tmp_path / f"{EXTRACTION_PREFIX}{name}" for name in ("stale", "live", "unowned"))
+    for folder in (stale, live, unowned):
+        (folder / "binaries").mkdir(parents=True)
+    (stale / "owner.pid").write_text(f"{dead.pid}\n")
+    (live / "owner.pid").write_text(f"{os.getpid()}\n")
+    assert remove_stale_extractions(str(tmp_path)) == [str(stale)]
+    assert not stale.exists() and live.exists() and unowned.exists()

@@ -15,7 +15,8 @@
 
 #include "fmu_variables.h"
 
-static const char *const PHASE_NAMES[] = {"instantiated", "initialization mode", "step mode", "terminated"};
+static const char *const PHASE_NAMES[] = {"instantiated", "initialization mode", "step mode", "terminated",
+                                          "failed (its estimate went non-finite; reset it)"};
 
 void model_log(const ModelInstance *instance, ModelStatus status, const char *format, ...)
 {
@@ -141,11 +142,39 @@ ModelStatus model_exit_initialization(ModelInstance *instance, const char *funct
 
 ModelStatus model_terminate(ModelInstance *instance, const char *function)
 {
-    if (!phase_allows(instance, function, IN(PHASE_INITIALIZATION) | IN(PHASE_STEP))) {
+    if (!phase_allows(instance, function, IN(PHASE_INITIALIZATION) | IN(PHASE_STEP) | IN(PHASE_FAILED))) {
         return MODEL_ERROR;
     }
     instance->data.phase = PHASE_TERMINATED;
     return MODEL_OK;
+}
+
+/* The estimate an importer reads: the attitude and the gains every other output derives from. */
+static int estimate_finite(const DcmOutputs *out)
+{
+    int i, j;
+    for (i = 0; i < 4; i++) {
+        if (!isfinite(out->q[i])) return 0;
+    }
+    for (i = 0; i < 3; i++) {
+        if (!isfinite(out->gyroGain[i]) || !isfinite(out->gyroDrift[i]) || !isfinite(out->feedback[i])) return 0;
+        for (j = 0; j < 3; j++) {
+            if (!isfinite(out->dcm[i][j])) return 0;
+        }
+    }
+    return 1;
+}
+
+/* A step whose estimate is not finite never hands it out: the instance fails until it is reset. */
+static ModelStatus refuse_non_finite(ModelInstance *instance, const char *function, ModelStatus status)
+{
+    if (estimate_finite(&instance->data.state.out)) {
+        return status;
+    }
+    instance->data.phase = PHASE_FAILED;
+    model_log(instance, MODEL_ERROR, "%s: the estimate went non-finite at t = %.6f s; the instance refuses "
+              "further steps and reads until it is reset", function, instance->data.time);
+    return MODEL_ERROR;
 }
 
 ModelStatus model_do_step(ModelInstance *instance, const char *function, double step)
@@ -163,14 +192,14 @@ ModelStatus model_do_step(ModelInstance *instance, const char *function, double 
     switch (status) {
     case DCM_OK:
         instance->data.time += step;
-        return MODEL_OK;
+        return refuse_non_finite(instance, function, MODEL_OK);
     case DCM_WARNING_REJECTED:
         instance->data.time += step;
         model_log(instance, MODEL_WARNING,
                   "%s: sample at t = %.6f s rejected: %s; the estimate holds (%ld rejected so far)",
                   function, instance->data.time, dcm_invalid_input(&instance->data.inputs),
                   (long)instance->data.state.out.rejectedSamples);
-        return MODEL_WARNING;
+        return refuse_non_finite(instance, function, MODEL_WARNING);
     case DCM_ERROR_BAD_STEP:
         model_log(instance, MODEL_ERROR, "%s: step size %g is beyond the estimator's limit", function, step);
         return MODEL_ERROR;

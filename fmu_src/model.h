@@ -24,7 +24,8 @@ typedef enum {
     PHASE_INSTANTIATED,
     PHASE_INITIALIZATION,
     PHASE_STEP,
-    PHASE_TERMINATED
+    PHASE_TERMINATED,
+    PHASE_FAILED      /* the estimate went non-finite: only reset, terminate or free from here */
 } ModelPhase;
 
 /* The glue's bridge to the importer's logger; `message` is already formatted. */

@@ -44,6 +44,14 @@ percentile_of_thresholds = 95
     return path
 
 
+def one_draw_campaign(folder: Path, scenario: str, draw: str, runs: int) -> Path:
+    """A campaign file over a shipped scenario with one line of draws."""
+    path = folder / "one.toml"
+    path.write_text(f'[campaign]\nscenario = "{ROOT / "scenarios" / f"{scenario}.toml"}"\nruns = {runs}\n'
+                    f"[campaign.draws]\n{draw}\n")
+    return path
+
+
 def by_index(rows) -> dict[int, dict]:
     return {row["index"]: comparable(row) for row in (rows.values() if isinstance(rows, dict) else rows)}
 
@@ -196,14 +204,7 @@ def test_killing_a_worker_halfway_loses_and_duplicates_nothing(reference, cluste
 
 
 def test_a_run_that_fails_inside_its_task_is_a_row_that_says_why(tmp_path):
-    path = tmp_path / "broken.toml"
-    path.write_text(f"""
-[campaign]
-scenario = "{ROOT / 'scenarios' / 'hand_launch.toml'}"
-runs = 2
-[campaign.draws]
-"controller.roll_gain" = {{ uniform = [1.0, 2.0] }}
-""")
+    path = one_draw_campaign(tmp_path, "hand_launch", '"controller.roll_gain" = { uniform = [1.0, 2.0] }', runs=2)
     campaign = load_campaign(path)
     outcome = run_campaign(campaign, tmp_path / "out", 2, workers=1, keep="none", dashboard=":0")
     assert [row["status"] for row in outcome.rows.values()] == ["error", "error"]
@@ -224,14 +225,8 @@ def test_a_run_whose_worker_dies_twice_is_an_error_row_with_the_reason(tmp_path)
     and records the second death."""
     cluster = DaskCluster(tmp_path, workers=1, allowed_failures=0)
     try:
-        path = tmp_path / "one.toml"
-        path.write_text(f"""
-[campaign]
-scenario = "{ROOT / 'scenarios' / 'rolling_dive.toml'}"
-runs = 1
-[campaign.draws]
-"glider.initial.heading_deg" = {{ uniform = [0.0, 360.0] }}
-""")
+        path = one_draw_campaign(tmp_path, "rolling_dive", '"glider.initial.heading_deg" = { uniform = [0.0, 360.0] }',
+                                 runs=1)
         out = tmp_path / "out"
         command = [sys.executable, "-m", "fastrot.cli", "campaign", str(path), "--out", str(out),
                    "--scheduler", cluster.address, "--keep", "none"]

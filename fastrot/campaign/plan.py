@@ -39,6 +39,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from fastrot.campaign.draws import ENVELOPES, Draw, DrawError, check_same, draw_run, run_seed
 from fastrot.scenario import Scenario, ScenarioError, load_scenario, parse_toml, read_toml_text
 
@@ -140,8 +142,8 @@ def toml_value(value: Any) -> str:
 def is_campaign_file(path: str | Path) -> bool:
     """A campaign file: a [campaign] table that names its scenario, and no [scenario] of its own."""
     try:
-        raw = tomllib.loads(Path(path).read_text())
-    except (OSError, UnicodeDecodeError, RecursionError, tomllib.TOMLDecodeError):
+        raw = parse_toml(Path(path), read_toml_text(Path(path)))
+    except ScenarioError:
         return False
     return isinstance(raw.get("campaign"), dict) and "scenario" not in raw
 
@@ -265,8 +267,6 @@ def _check_first_run(campaign: Campaign, fail) -> Scenario:
     except ScenarioError as error:
         raise ScenarioError(f"{campaign.path}: campaign.draws: run 0 does not load: {error}") from None
     try:
-        import numpy as np
-
         resolve_config(scenario.sensors, np.random.default_rng(0))
     except ValueError as error:
         raise ScenarioError(f"{campaign.path}: campaign.draws: run 0's [sensors]: {error}") from None
